@@ -37,7 +37,8 @@ CONV_IMPLS = ("xla", "im2col")
 
 def _uniform(key: Array, shape: tuple[int, ...], fan_in: int, dtype: Any) -> Array:
     bound = 1.0 / math.sqrt(fan_in)
-    return jax.random.uniform(key, shape, dtype, -bound, bound)
+    # Drawn flat and reshaped: XLA:CPU compiles the random bits of a rank-4 shape several times slower.
+    return jax.random.uniform(key, (math.prod(shape),), dtype, -bound, bound).reshape(shape)
 
 
 def _stat_dtype(dtype: Any) -> Any:
