@@ -123,7 +123,8 @@ def test_first_update_has_lr_zero_but_moments_move():
     params, grad_fn, _ = _problem(jnp.float32)
     cfg = optim.AdamWConfig(lr=1e-2, weight_decay=0.5)
     grads = grad_fn(params)
-    new, state, info = optim.update(grads, optim.init(params), params, cfg, optim.cosine_with_warmup(0, 5, 50))
+    update = jax.jit(optim.update, static_argnums=3)  # the config is hashable, so it can be a static argument
+    new, state, info = update(grads, optim.init(params), params, cfg, optim.cosine_with_warmup(0, 5, 50))
     jax.tree.map(lambda a, b: np.testing.assert_array_equal(np.asarray(a), np.asarray(b)), new, params)
     assert int(state.count) == 1
     assert float(optim.global_norm(state.mu)) > 0
