@@ -218,7 +218,8 @@ def add_second_index_embedding(key: Array, params: Params, cfg: UNetConfig, *, z
 
 # ----------------------------------------------------------------------------------------------- apply
 def _resolve_dtype(params: Params, cfg: UNetConfig, compute_dtype: Any) -> tuple[Any, Any]:
-    pdt = jnp.dtype(params["final"]["out"]["w"].dtype)
+    # Read the dtype from a block every variant keeps: SECD's heads replace params['final']['out'].
+    pdt = jnp.dtype(params["final"]["block"]["conv"]["w"].dtype)
     cd = cfg.compute_dtype if compute_dtype is None else compute_dtype
     return pdt, (pdt if cd is None else jnp.dtype(cd))
 
