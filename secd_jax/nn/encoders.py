@@ -128,13 +128,12 @@ def feature_dim(cfg: EncoderConfig) -> int:
 
 
 # ------------------------------------------------------------------------------------------- ResNet
-def _init_basic_block(key: Array, cin: int, cout: int, stride: int, dtype: Any) -> Params:
-    k1, k2, k3 = jax.random.split(key, 3)
-    p = {"conv0": L.init_conv2d(k1, cin, cout, 3, bias=False, dtype=dtype), "norm0": L.init_group_norm(cout, dtype=dtype),
-         "conv1": L.init_conv2d(k2, cout, cout, 3, bias=False, dtype=dtype), "norm1": L.init_group_norm(cout, dtype=dtype)}
+def _basic_block_spec(cin: int, cout: int, stride: int) -> dict:
+    p = {"conv0": L.conv2d_spec(cin, cout, 3, bias=False), "norm0": L.group_norm_spec(cout),
+         "conv1": L.conv2d_spec(cout, cout, 3, bias=False), "norm1": L.group_norm_spec(cout)}
     if stride != 1 or cin != cout:
-        p["down_conv"] = L.init_conv2d(k3, cin, cout, 1, bias=False, dtype=dtype)
-        p["down_norm"] = L.init_group_norm(cout, dtype=dtype)
+        p["down_conv"] = L.conv2d_spec(cin, cout, 1, bias=False)
+        p["down_norm"] = L.group_norm_spec(cout)
     return p
 
 
@@ -155,22 +154,20 @@ def _stage_strides(cfg: EncoderConfig) -> list[int]:
     return [1] + [2] * (len(cfg.image_widths) - 1)
 
 
-def _init_image_encoder(key: Array, cfg: EncoderConfig, dtype: Any) -> Params:
+def _image_encoder_spec(cfg: EncoderConfig) -> dict:
     widths = cfg.image_widths
-    keys = iter(jax.random.split(key, 3 + len(widths) * cfg.image_blocks))
-    p: Params = {"stem": {"conv": L.init_conv2d(next(keys), 3, widths[0], 7, bias=False, dtype=dtype),
-                          "norm": L.init_group_norm(widths[0], dtype=dtype)}}
+    p: dict = {"stem": {"conv": L.conv2d_spec(3, widths[0], 7, bias=False), "norm": L.group_norm_spec(widths[0])}}
     cin = widths[0]
     for s, (w, stride) in enumerate(zip(widths, _stage_strides(cfg))):
         for b in range(cfg.image_blocks):
-            p.setdefault(f"stage{s}", {})[f"block{b}"] = _init_basic_block(next(keys), cin, w, stride if b == 0 else 1, dtype)
+            p.setdefault(f"stage{s}", {})[f"block{b}"] = _basic_block_spec(cin, w, stride if b == 0 else 1)
             cin = w
     if cfg.pool == "spatial_softmax":
-        p["keypoints"] = L.init_conv2d(next(keys), cin, cfg.num_keypoints, 1, dtype=dtype)
+        p["keypoints"] = L.conv2d_spec(cin, cfg.num_keypoints, 1)
         proj_in = 2 * cfg.num_keypoints
     else:
         proj_in = cin
-    p["proj"] = L.init_linear(next(keys), proj_in, cfg.image_feature_dim, dtype=dtype)
+    p["proj"] = L.linear_spec(proj_in, cfg.image_feature_dim)
     return p
 
 
@@ -202,20 +199,23 @@ def _image_encoder(p: Params, cfg: EncoderConfig, x: Array) -> Array:
 
 
 # ----------------------------------------------------------------------------------------- init/apply
-def init(key: Array, cfg: EncoderConfig, *, dtype: Any = jnp.float32) -> Params:
-    """{'images': {key: ResNet params}} and/or {'mlp': {'layer<i>': Linear}}; {} for the plain DP state encoder."""
+def param_specs(cfg: EncoderConfig) -> dict:
+    """{'images': {key: ResNet tree}} and/or {'mlp': {'layer<i>': Linear}}; {} for DP's plain state encoder.
+    Leaves are layers.ParamSpec (shape + PyTorch default initialiser)."""
     if not isinstance(cfg, EncoderConfig):
         raise ValueError(f"cfg must be an EncoderConfig; got {type(cfg).__name__}")
-    k_img, k_mlp = jax.random.split(key)
-    params: Params = {}
+    specs: dict = {}
     if cfg.image_keys:
-        ks = jax.random.split(k_img, len(cfg.image_keys))
-        params["images"] = {name: _init_image_encoder(k, cfg, dtype) for name, k in zip(cfg.image_keys, ks)}
+        specs["images"] = {name: _image_encoder_spec(cfg) for name in cfg.image_keys}
     if cfg.mlp_dims:
         dims = (sum(d for _, d in cfg.low_dim),) + cfg.mlp_dims
-        ks = jax.random.split(k_mlp, len(cfg.mlp_dims))
-        params["mlp"] = {f"layer{i}": L.init_linear(k, dims[i], dims[i + 1], dtype=dtype) for i, k in enumerate(ks)}
-    return params
+        specs["mlp"] = {f"layer{i}": L.linear_spec(dims[i], dims[i + 1]) for i in range(len(cfg.mlp_dims))}
+    return specs
+
+
+def init(key: Array, cfg: EncoderConfig, *, dtype: Any = jnp.float32) -> Params:
+    """Encoder parameters (their own tree, for a separate learning rate); see param_specs."""
+    return L.materialize(key, param_specs(cfg), dtype=dtype)
 
 
 def _as_dict(cfg: EncoderConfig, obs: Any) -> Mapping[str, Any]:

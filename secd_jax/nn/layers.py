@@ -4,7 +4,9 @@ Layout: channels last. 1D activations are [B, T, C] (NWC), 2D activations [B, H,
 GPU convolutions and matrix products prefer channels last, so no transposes are needed anywhere.
 
 Every layer is a pair `init_<layer>(key, ...) -> params` (a dict of arrays only, so it is a plain pytree
-for grad / optimisers / checkpoints) and `<layer>(params, x, ...)` taking the static hyper-parameters
+for grad / optimisers / checkpoints) and `<layer>(params, x, ...)`; `<layer>_spec(...)` gives the same tree
+with ParamSpec leaves (shape + initialiser), so a whole network is initialised by `materialize` from one
+random draw taking the static hyper-parameters
 (stride, padding, groups) as arguments. Weights are cast to the dtype of `x`: the caller chooses the
 compute dtype by casting the activations (see `unet.apply(..., compute_dtype=...)`).
 
@@ -22,6 +24,7 @@ fan_in = in * prod(kernel) (ConvTranspose: out * kernel, because PyTorch reads f
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import Any
 
@@ -35,10 +38,45 @@ Params = dict
 CONV_IMPLS = ("xla", "im2col")
 
 
-def _uniform(key: Array, shape: tuple[int, ...], fan_in: int, dtype: Any) -> Array:
-    bound = 1.0 / math.sqrt(fan_in)
-    # Drawn flat and reshaped: XLA:CPU compiles the random bits of a rank-4 shape several times slower.
-    return jax.random.uniform(key, (math.prod(shape),), dtype, -bound, bound).reshape(shape)
+@dataclasses.dataclass(frozen=True)
+class ParamSpec:
+    """Shape and initialiser of one parameter; a pytree leaf of a network's spec tree.
+
+    init: 'uniform' = U(-1/sqrt(fan_in), 1/sqrt(fan_in)) (PyTorch's Linear/Conv default), 'ones', 'zeros'.
+    """
+
+    shape: tuple[int, ...]
+    init: str = "uniform"
+    fan_in: int = 1
+
+
+def materialize(key: Array, specs: Any, *, dtype: Any = jnp.float32) -> Any:
+    """Arrays for a pytree of ParamSpec leaves, from ONE random draw sliced per leaf.
+
+    A single draw instead of one per leaf keeps XLA:CPU compile time of a whole network's init to about a
+    second (dozens of separate threefry calls take tens of seconds to compile on 2 cores).
+    """
+    leaves, treedef = jax.tree_util.tree_flatten(specs)
+    n_uniform = sum(math.prod(s.shape) for s in leaves if s.init == "uniform")
+    u = jax.random.uniform(key, (n_uniform,), dtype, -1.0, 1.0) if n_uniform else None
+    out, offset = [], 0
+    for s in leaves:
+        if s.init == "uniform":
+            n = math.prod(s.shape)
+            out.append(u[offset: offset + n].reshape(s.shape) * jnp.asarray(1.0 / math.sqrt(s.fan_in), dtype))
+            offset += n
+        elif s.init == "ones":
+            out.append(jnp.ones(s.shape, dtype))
+        elif s.init == "zeros":
+            out.append(jnp.zeros(s.shape, dtype))
+        else:
+            raise ValueError(f"ParamSpec.init must be 'uniform', 'ones' or 'zeros'; got {s.init!r}")
+    return jax.tree_util.tree_unflatten(treedef, out)
+
+
+def spec_shapes(specs: Any, dtype: Any = jnp.float32) -> Any:
+    """jax.ShapeDtypeStruct leaves for a spec tree (nothing is computed)."""
+    return jax.tree_util.tree_map(lambda s: jax.ShapeDtypeStruct(s.shape, jnp.dtype(dtype)), specs)
 
 
 def _stat_dtype(dtype: Any) -> Any:
@@ -47,13 +85,16 @@ def _stat_dtype(dtype: Any) -> Any:
 
 
 # --------------------------------------------------------------------------------------------- linear
-def init_linear(key: Array, in_features: int, out_features: int, *, bias: bool = True, dtype: Any = jnp.float32) -> Params:
-    """nn.Linear(in_features, out_features): {'w': [in, out], 'b': [out]}."""
-    kw, kb = jax.random.split(key)
-    p = {"w": _uniform(kw, (in_features, out_features), in_features, dtype)}
+def linear_spec(in_features: int, out_features: int, *, bias: bool = True) -> dict:
+    """nn.Linear(in_features, out_features): {'w': [in, out], 'b': [out]}, fan_in = in."""
+    p = {"w": ParamSpec((in_features, out_features), "uniform", in_features)}
     if bias:
-        p["b"] = _uniform(kb, (out_features,), in_features, dtype)
+        p["b"] = ParamSpec((out_features,), "uniform", in_features)
     return p
+
+
+def init_linear(key: Array, in_features: int, out_features: int, *, bias: bool = True, dtype: Any = jnp.float32) -> Params:
+    return materialize(key, linear_spec(in_features, out_features, bias=bias), dtype=dtype)
 
 
 def linear(params: Params, x: Array) -> Array:
@@ -65,15 +106,18 @@ def linear(params: Params, x: Array) -> Array:
 
 
 # --------------------------------------------------------------------------------------------- conv1d
+def conv1d_spec(in_channels: int, out_channels: int, kernel_size: int, *, bias: bool = True) -> dict:
+    """nn.Conv1d(in, out, k): {'w': [k, in, out], 'b': [out]}, fan_in = in * k."""
+    fan_in = in_channels * kernel_size
+    p = {"w": ParamSpec((kernel_size, in_channels, out_channels), "uniform", fan_in)}
+    if bias:
+        p["b"] = ParamSpec((out_channels,), "uniform", fan_in)
+    return p
+
+
 def init_conv1d(key: Array, in_channels: int, out_channels: int, kernel_size: int, *, bias: bool = True,
                 dtype: Any = jnp.float32) -> Params:
-    """nn.Conv1d(in, out, k): {'w': [k, in, out], 'b': [out]}, fan_in = in * k."""
-    kw, kb = jax.random.split(key)
-    fan_in = in_channels * kernel_size
-    p = {"w": _uniform(kw, (kernel_size, in_channels, out_channels), fan_in, dtype)}
-    if bias:
-        p["b"] = _uniform(kb, (out_channels,), fan_in, dtype)
-    return p
+    return materialize(key, conv1d_spec(in_channels, out_channels, kernel_size, bias=bias), dtype=dtype)
 
 
 def conv1d_out_length(length: int, kernel_size: int, stride: int = 1, padding: int = 0, dilation: int = 1) -> int:
@@ -114,15 +158,18 @@ def conv1d(params: Params, x: Array, *, stride: int = 1, padding: int = 0, dilat
 
 
 # ----------------------------------------------------------------------------------- conv_transpose1d
+def conv_transpose1d_spec(in_channels: int, out_channels: int, kernel_size: int, *, bias: bool = True) -> dict:
+    """nn.ConvTranspose1d(in, out, k): {'w': [k, in, out], 'b': [out]}, fan_in = out * k (PyTorch's rule)."""
+    fan_in = out_channels * kernel_size
+    p = {"w": ParamSpec((kernel_size, in_channels, out_channels), "uniform", fan_in)}
+    if bias:
+        p["b"] = ParamSpec((out_channels,), "uniform", fan_in)
+    return p
+
+
 def init_conv_transpose1d(key: Array, in_channels: int, out_channels: int, kernel_size: int, *, bias: bool = True,
                           dtype: Any = jnp.float32) -> Params:
-    """nn.ConvTranspose1d(in, out, k): {'w': [k, in, out], 'b': [out]}, fan_in = out * k (PyTorch's rule)."""
-    kw, kb = jax.random.split(key)
-    fan_in = out_channels * kernel_size
-    p = {"w": _uniform(kw, (kernel_size, in_channels, out_channels), fan_in, dtype)}
-    if bias:
-        p["b"] = _uniform(kb, (out_channels,), fan_in, dtype)
-    return p
+    return materialize(key, conv_transpose1d_spec(in_channels, out_channels, kernel_size, bias=bias), dtype=dtype)
 
 
 def conv_transpose1d_out_length(length: int, kernel_size: int, stride: int = 1, padding: int = 0,
@@ -168,16 +215,19 @@ def conv_transpose1d(params: Params, x: Array, *, stride: int = 1, padding: int 
 
 
 # --------------------------------------------------------------------------------------------- conv2d
+def conv2d_spec(in_channels: int, out_channels: int, kernel_size: int | tuple[int, int], *, bias: bool = True) -> dict:
+    """nn.Conv2d(in, out, k): {'w': [kh, kw, in, out], 'b': [out]}, fan_in = in * kh * kw."""
+    kh, kw = (kernel_size, kernel_size) if isinstance(kernel_size, int) else tuple(kernel_size)
+    fan_in = in_channels * kh * kw
+    p = {"w": ParamSpec((kh, kw, in_channels, out_channels), "uniform", fan_in)}
+    if bias:
+        p["b"] = ParamSpec((out_channels,), "uniform", fan_in)
+    return p
+
+
 def init_conv2d(key: Array, in_channels: int, out_channels: int, kernel_size: int | tuple[int, int], *,
                 bias: bool = True, dtype: Any = jnp.float32) -> Params:
-    """nn.Conv2d(in, out, k): {'w': [kh, kw, in, out], 'b': [out]}, fan_in = in * kh * kw."""
-    kh, kw_ = (kernel_size, kernel_size) if isinstance(kernel_size, int) else tuple(kernel_size)
-    kw, kb = jax.random.split(key)
-    fan_in = in_channels * kh * kw_
-    p = {"w": _uniform(kw, (kh, kw_, in_channels, out_channels), fan_in, dtype)}
-    if bias:
-        p["b"] = _uniform(kb, (out_channels,), fan_in, dtype)
-    return p
+    return materialize(key, conv2d_spec(in_channels, out_channels, kernel_size, bias=bias), dtype=dtype)
 
 
 def conv2d(params: Params, x: Array, *, stride: int = 1, padding: int = 0) -> Array:
@@ -198,9 +248,13 @@ def max_pool2d(x: Array, *, kernel_size: int, stride: int, padding: int = 0) -> 
 
 
 # ------------------------------------------------------------------------------------------ group norm
-def init_group_norm(num_channels: int, *, dtype: Any = jnp.float32) -> Params:
+def group_norm_spec(num_channels: int) -> dict:
     """nn.GroupNorm(G, C): {'scale': ones [C], 'bias': zeros [C]}."""
-    return {"scale": jnp.ones((num_channels,), dtype), "bias": jnp.zeros((num_channels,), dtype)}
+    return {"scale": ParamSpec((num_channels,), "ones"), "bias": ParamSpec((num_channels,), "zeros")}
+
+
+def init_group_norm(num_channels: int, *, dtype: Any = jnp.float32) -> Params:
+    return materialize(None, group_norm_spec(num_channels), dtype=dtype)
 
 
 def group_norm(params: Params, x: Array, num_groups: int, *, eps: float = 1e-5, out_dtype: Any = None) -> Array:

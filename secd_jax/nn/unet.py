@@ -141,59 +141,59 @@ def _set(tree: dict, path: tuple[str, ...], value: Any) -> None:
 
 
 # ------------------------------------------------------------------------------------------------ init
-def _init_conv_block(key: Array, cin: int, cout: int, k: int, dtype: Any) -> Params:
-    return {"conv": L.init_conv1d(key, cin, cout, k, dtype=dtype), "norm": L.init_group_norm(cout, dtype=dtype)}
+def _conv_block_spec(cin: int, cout: int, k: int) -> dict:
+    return {"conv": L.conv1d_spec(cin, cout, k), "norm": L.group_norm_spec(cout)}
 
 
-def _init_res(key: Array, cin: int, cout: int, cfg: UNetConfig, dtype: Any) -> Params:
-    k0, k1, k2, k3 = jax.random.split(key, 4)
+def _res_spec(cin: int, cout: int, cfg: UNetConfig) -> dict:
     film_out = 2 * cout if cfg.cond_predict_scale else cout
     p = {
-        "conv0": _init_conv_block(k0, cin, cout, cfg.kernel_size, dtype),
-        "conv1": _init_conv_block(k1, cout, cout, cfg.kernel_size, dtype),
-        "film": L.init_linear(k2, cfg.cond_dim, film_out, dtype=dtype),
+        "conv0": _conv_block_spec(cin, cout, cfg.kernel_size),
+        "conv1": _conv_block_spec(cout, cout, cfg.kernel_size),
+        "film": L.linear_spec(cfg.cond_dim, film_out),
     }
     if cin != cout:
-        p["residual"] = L.init_conv1d(k3, cin, cout, 1, dtype=dtype)
+        p["residual"] = L.conv1d_spec(cin, cout, 1)
     return p
 
 
-def _init_step_encoder(key: Array, e: int, dtype: Any) -> Params:
-    k1, k2 = jax.random.split(key)
-    return {"linear0": L.init_linear(k1, e, 4 * e, dtype=dtype), "linear1": L.init_linear(k2, 4 * e, e, dtype=dtype)}
+def _step_encoder_spec(e: int) -> dict:
+    return {"linear0": L.linear_spec(e, 4 * e), "linear1": L.linear_spec(4 * e, e)}
 
 
-def init(key: Array, cfg: UNetConfig, *, dtype: Any = jnp.float32) -> Params:
-    """Parameters with PyTorch's default initialisation.
+def param_specs(cfg: UNetConfig) -> dict:
+    """The parameter tree with layers.ParamSpec leaves (shape + PyTorch default initialiser).
 
     Tree: {'step_encoder': {'linear0', 'linear1'}, ['step_encoder2'],
            'down': {'level<l>': {'res0', 'res1', ['downsample']}}, 'mid': {'res0', 'res1'},
            'up': {'level<l>': {'res0', 'res1', 'upsample'}}, 'final': {'block', 'out'}};
-    res block: {'conv0': {'conv', 'norm'}, 'conv1': {'conv', 'norm'}, 'film', ['residual']}.
+    res block: {'conv0': {'conv', 'norm'}, 'conv1': {'conv', 'norm'}, 'film', ['residual']};
+    conv/linear leaves 'w', 'b'; norm leaves 'scale', 'bias'.
     """
     if not isinstance(cfg, UNetConfig):
         raise ValueError(f"cfg must be a UNetConfig; got {type(cfg).__name__}")
-    specs = _res_specs(cfg)
-    n = len(cfg.down_dims)
-    keys = iter(jax.random.split(key, len(specs) + 2 * n + 4))
-    params: Params = {"step_encoder": _init_step_encoder(next(keys), cfg.diffusion_step_embed_dim, dtype)}
+    specs: dict = {"step_encoder": _step_encoder_spec(cfg.diffusion_step_embed_dim)}
     if cfg.second_index_embedding:
-        params["step_encoder2"] = _init_step_encoder(next(keys), cfg.diffusion_step_embed_dim, dtype)
-    for path, ci, co in specs:
-        _set(params, path, _init_res(next(keys), ci, co, cfg, dtype))
+        specs["step_encoder2"] = _step_encoder_spec(cfg.diffusion_step_embed_dim)
+    for path, ci, co in _res_specs(cfg):
+        _set(specs, path, _res_spec(ci, co, cfg))
     for l, d in enumerate(cfg.down_dims[:-1]):
-        _set(params, ("down", f"level{l}", "downsample"), L.init_conv1d(next(keys), d, d, 3, dtype=dtype))
+        _set(specs, ("down", f"level{l}", "downsample"), L.conv1d_spec(d, d, 3))
     for l, d in enumerate(reversed(cfg.down_dims[:-1])):
-        _set(params, ("up", f"level{l}", "upsample"), L.init_conv_transpose1d(next(keys), d, d, 4, dtype=dtype))
+        _set(specs, ("up", f"level{l}", "upsample"), L.conv_transpose1d_spec(d, d, 4))
     d0 = cfg.down_dims[0]
-    params["final"] = {"block": _init_conv_block(next(keys), d0, d0, cfg.kernel_size, dtype),
-                       "out": L.init_conv1d(next(keys), d0, cfg.input_dim, 1, dtype=dtype)}
-    return params
+    specs["final"] = {"block": _conv_block_spec(d0, d0, cfg.kernel_size), "out": L.conv1d_spec(d0, cfg.input_dim, 1)}
+    return specs
+
+
+def init(key: Array, cfg: UNetConfig, *, dtype: Any = jnp.float32) -> Params:
+    """Parameters with PyTorch's default initialisation (tree: see param_specs)."""
+    return L.materialize(key, param_specs(cfg), dtype=dtype)
 
 
 def param_shapes(cfg: UNetConfig, *, dtype: Any = jnp.float32) -> Params:
     """The parameter tree as jax.ShapeDtypeStruct leaves (nothing is materialised)."""
-    return jax.eval_shape(lambda k: init(k, cfg, dtype=dtype), jax.random.key(0))
+    return L.spec_shapes(param_specs(cfg), dtype)
 
 
 def param_count(cfg: UNetConfig) -> int:
@@ -210,7 +210,7 @@ def add_second_index_embedding(key: Array, params: Params, cfg: UNetConfig, *, z
     """
     if cfg.second_index_embedding or "step_encoder2" in params:
         raise ValueError("add_second_index_embedding: the network already has a second index embedding")
-    enc = _init_step_encoder(key, cfg.diffusion_step_embed_dim, params["final"]["out"]["w"].dtype)
+    enc = L.materialize(key, _step_encoder_spec(cfg.diffusion_step_embed_dim), dtype=params["final"]["out"]["w"].dtype)
     if zero_init:
         enc["linear1"] = jax.tree_util.tree_map(jnp.zeros_like, enc["linear1"])
     return {**params, "step_encoder2": enc}, dataclasses.replace(cfg, second_index_embedding=True)
