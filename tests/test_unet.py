@@ -304,3 +304,6 @@ def test_bad_inputs_raise(tiny_params):
             unet.apply(tiny_params, TINY, args["sample"], args["timestep"], args["global_cond"])
     with pytest.raises(ValueError, match="conv_impl"):
         unet.apply(tiny_params, TINY, sample, ts, cond, conv_impl="winograd")
+    for bad in ("float16", "fp8", jnp.int32):
+        with pytest.raises(ValueError, match="compute_dtype"):
+            unet.apply(tiny_params, TINY, sample, ts, cond, compute_dtype=bad)

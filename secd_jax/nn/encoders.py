@@ -218,6 +218,16 @@ def init(key: Array, cfg: EncoderConfig, *, dtype: Any = jnp.float32) -> Params:
     return L.materialize(key, param_specs(cfg), dtype=dtype)
 
 
+def _compute_dtype(cd: Any) -> Any:
+    try:
+        dt = jnp.dtype(cd)
+    except TypeError:
+        dt = None
+    if dt is None or dt.name not in ("float32", "bfloat16", "float64"):
+        raise ValueError(f"compute_dtype must be None, 'float32', 'bfloat16' or 'float64'; got {cd!r}")
+    return dt
+
+
 def _as_dict(cfg: EncoderConfig, obs: Any) -> Mapping[str, Any]:
     if isinstance(obs, Mapping):
         missing = [k for k in cfg.keys if k not in obs]
@@ -277,7 +287,7 @@ def apply(params: Params, cfg: EncoderConfig, obs: Any, *, compute_dtype: Any = 
     t = cfg.n_obs_steps
     leaves = jax.tree_util.tree_leaves(params)
     pdt = leaves[0].dtype if leaves else jnp.asarray(obs[cfg.low_dim[0][0]]).dtype
-    cdt = pdt if compute_dtype is None else jnp.dtype(compute_dtype)
+    cdt = pdt if compute_dtype is None else _compute_dtype(compute_dtype)
     parts = []
     for k in cfg.image_keys:
         x = jnp.asarray(obs[k])

@@ -210,7 +210,7 @@ def add_second_index_embedding(key: Array, params: Params, cfg: UNetConfig, *, z
     """
     if cfg.second_index_embedding or "step_encoder2" in params:
         raise ValueError("add_second_index_embedding: the network already has a second index embedding")
-    enc = L.materialize(key, _step_encoder_spec(cfg.diffusion_step_embed_dim), dtype=params["final"]["out"]["w"].dtype)
+    enc = L.materialize(key, _step_encoder_spec(cfg.diffusion_step_embed_dim), dtype=params["final"]["block"]["conv"]["w"].dtype)
     if zero_init:
         enc["linear1"] = jax.tree_util.tree_map(jnp.zeros_like, enc["linear1"])
     return {**params, "step_encoder2": enc}, dataclasses.replace(cfg, second_index_embedding=True)
@@ -221,7 +221,15 @@ def _resolve_dtype(params: Params, cfg: UNetConfig, compute_dtype: Any) -> tuple
     # Read the dtype from a block every variant keeps: SECD's heads replace params['final']['out'].
     pdt = jnp.dtype(params["final"]["block"]["conv"]["w"].dtype)
     cd = cfg.compute_dtype if compute_dtype is None else compute_dtype
-    return pdt, (pdt if cd is None else jnp.dtype(cd))
+    if cd is None:
+        return pdt, pdt
+    try:
+        name = jnp.dtype(cd).name
+    except TypeError:
+        name = None
+    if name is None or name not in COMPUTE_DTYPES:
+        raise ValueError(f"compute_dtype must be one of {COMPUTE_DTYPES}; got {cd!r}")
+    return pdt, jnp.dtype(name)
 
 
 def _check_inputs(cfg: UNetConfig, sample: Array, timestep: Array, global_cond: Array | None,
@@ -317,8 +325,6 @@ def apply_features(params: Params, cfg: UNetConfig, sample: Array, timestep: Arr
     impl = cfg.conv_impl if conv_impl is None else conv_impl
     if impl not in L.CONV_IMPLS:
         raise ValueError(f"conv_impl must be one of {L.CONV_IMPLS}; got {impl!r}")
-    if compute_dtype is not None and compute_dtype not in COMPUTE_DTYPES and jnp.dtype(compute_dtype).name not in COMPUTE_DTYPES:
-        raise ValueError(f"compute_dtype must be one of {COMPUTE_DTYPES}; got {compute_dtype!r}")
     pdt, cdt = _resolve_dtype(params, cfg, compute_dtype)
     b = sample.shape[0]
     e = cfg.diffusion_step_embed_dim
