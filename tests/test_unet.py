@@ -253,7 +253,9 @@ def test_second_index_embedding(tiny_params):
 def test_from_torch_state_dict_errors_name_the_key(tiny_params):
     sd = unet.to_torch_state_dict(tiny_params, TINY)
     back = unet.from_torch_state_dict(sd, TINY)
-    assert jax.tree_util.tree_all(jax.tree_util.tree_map(lambda a, b: bool(jnp.array_equal(a, b)), back, tiny_params))
+    assert jax.tree_util.tree_structure(back) == jax.tree_util.tree_structure(tiny_params)
+    for a, b in zip(jax.tree_util.tree_leaves(back), jax.tree_util.tree_leaves(tiny_params)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     missing = dict(sd)
     del missing["mid_modules.1.cond_encoder.1.bias"]
     with pytest.raises(ValueError, match=r"missing key.*mid_modules\.1\.cond_encoder\.1\.bias"):

@@ -210,7 +210,8 @@ def add_second_index_embedding(key: Array, params: Params, cfg: UNetConfig, *, z
     """
     if cfg.second_index_embedding or "step_encoder2" in params:
         raise ValueError("add_second_index_embedding: the network already has a second index embedding")
-    enc = L.materialize(key, _step_encoder_spec(cfg.diffusion_step_embed_dim), dtype=params["final"]["block"]["conv"]["w"].dtype)
+    dtype = params["final"]["block"]["conv"]["w"].dtype
+    enc = L.materialize(key, _step_encoder_spec(cfg.diffusion_step_embed_dim), dtype=dtype)
     if zero_init:
         enc["linear1"] = jax.tree_util.tree_map(jnp.zeros_like, enc["linear1"])
     return {**params, "step_encoder2": enc}, dataclasses.replace(cfg, second_index_embedding=True)
