@@ -127,6 +127,7 @@ def test_bad_obs_raise(image_setup):
         E.apply(params, cfg, {k: v for k, v in good.items() if k != "gripper"})
     with pytest.raises(ValueError, match="bare array"):
         E.apply(params, cfg, good["eef"])
+    assert E.check_obs(cfg, good) == 2
     with pytest.raises(ValueError, match="compute_dtype"):
         E.apply(params, cfg, good, compute_dtype="float16")
 

@@ -276,6 +276,11 @@ def _check_obs(cfg: EncoderConfig, obs: Mapping[str, Any]) -> int:
     return int(batch)
 
 
+def check_obs(cfg: EncoderConfig, obs: Any) -> int:
+    """Validate obs (dict or bare array) against cfg as `apply` does; returns the batch size B."""
+    return _check_obs(cfg, _as_dict(cfg, obs))
+
+
 def apply(params: Params, cfg: EncoderConfig, obs: Any, *, compute_dtype: Any = None) -> Array:
     """obs (dict of [B, n_obs_steps, ...] arrays, or one array) -> features [B, feature_dim(cfg)].
 
