@@ -1,0 +1,188 @@
+"""Base API shared by every environment: the `State` pytree, the `Env` class, auto-reset and batching.
+
+Semantics every env follows (the closed-loop evaluator and the demo writer rely on them):
+- `reset(key) -> State` and `step(State, action[10]) -> State` are pure and jittable; batch them with
+  `jax.vmap` (see `batch_reset` / `batch_step`) and roll out with `lax.scan` (see `rollout_fn`).
+- `State.obs` is the flat float32 policy vector [D]; `env.obs_keys` / `env.obs_sizes` name its
+  consecutive slices and `env.split_obs(obs)` returns them as a dict (the HDF5 `obs/<key>` datasets).
+- `State.info["success"]` (bool) is latched: once the task is solved it stays True for the episode.
+  `State.reward` is 1.0 on every step where `success` holds, else 0.0 (RoboMimic's sparse reward).
+- `State.done` = success | time limit (`info["step"] >= config.episode_length`, control steps) | a
+  NaN in qpos/qvel (so one exploding world never poisons a batch). `info["truncated"]` marks the time
+  limit. `step` keeps simulating after `done`; wrap it with `auto_reset_step` to start a new episode.
+- `State.metrics` is a dict of float32 scalars (per env) for logging.
+- Observations and task predicates are computed from qpos/qvel only, so `reset` does not need an
+  `mjx.forward` (one physics compile fewer); `State.data`'s derived fields (xpos, contacts, ...) are
+  filled in by the first `step`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+ACTION_SIZE = 10  # dpos(3) in [-1, 1] (x action_scale metres), rot6d(6), gripper closure(1) in [0, 1]
+
+
+@functools.partial(
+    jax.tree_util.register_dataclass,
+    data_fields=["data", "obs", "reward", "done", "metrics", "info"],
+    meta_fields=[],
+)
+@dataclasses.dataclass
+class State:
+    """Environment state (a pytree; every leaf gets a leading batch axis under vmap).
+
+    data: mjx.Data      physics state
+    obs: [D] float32    flat observation (see the env module docstring for the fields)
+    reward: [] float32  1.0 while the task is solved, else 0.0
+    done: [] bool       success | time limit | NaN
+    metrics: dict[str, [] float32]
+    info: dict          task bookkeeping (step counter, actuator set-points, success, per-cup flags ...)
+    """
+
+    data: Any
+    obs: jax.Array
+    reward: jax.Array
+    done: jax.Array
+    metrics: dict
+    info: dict
+
+    def replace(self, **kw) -> "State":
+        return dataclasses.replace(self, **kw)
+
+
+def as_raw_key(key: jax.Array) -> jax.Array:
+    """Accept typed (`jax.random.key`) or raw uint32[2] keys; return the raw form stored in State.info."""
+    if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
+        return jax.random.key_data(key)
+    return key
+
+
+class Env:
+    """Base class. Subclasses set `name`, `config`, `obs_sizes` (ordered dict name -> size) and implement
+    `reset` / `step`. `mj_model` is the C MuJoCo model (rendering, C reference), `mjx_model` its MJX copy."""
+
+    name: str = ""
+    config: Any = None
+    obs_sizes: dict[str, int] = {}
+    action_size: int = ACTION_SIZE
+
+    @property
+    def obs_keys(self) -> tuple[str, ...]:
+        return tuple(self.obs_sizes)
+
+    @property
+    def observation_size(self) -> int:
+        """Size D of the flat observation, from `jax.eval_shape` of `reset` (no compile, no FLOPs)."""
+        shape = jax.eval_shape(self.reset, jax.ShapeDtypeStruct((2,), jnp.uint32)).obs.shape
+        return int(shape[-1])
+
+    def obs_slices(self) -> dict[str, slice]:
+        out, start = {}, 0
+        for k, n in self.obs_sizes.items():
+            out[k] = slice(start, start + n)
+            start += n
+        return out
+
+    def split_obs(self, obs: Any) -> dict[str, Any]:
+        """Flat obs [..., D] -> {key: [..., size]} (works on jax and numpy arrays)."""
+        return {k: obs[..., s] for k, s in self.obs_slices().items()}
+
+    def concat_obs(self, obs_dict: dict[str, Any], keys: tuple[str, ...] | None = None) -> Any:
+        """Inverse of `split_obs` for the chosen keys (default: all, in `obs_keys` order)."""
+        keys = self.obs_keys if keys is None else keys
+        xp = jnp if any(isinstance(obs_dict[k], jax.Array) for k in keys) else np
+        return xp.concatenate([obs_dict[k] for k in keys], axis=-1)
+
+    def reset(self, key: jax.Array) -> State:  # pragma: no cover - abstract
+        raise TypeError(f"{type(self).__name__} must implement reset")
+
+    def step(self, state: State, action: jax.Array) -> State:  # pragma: no cover - abstract
+        raise TypeError(f"{type(self).__name__} must implement step")
+
+    def mocap_pos(self, state: State) -> jax.Array:
+        """Mocap positions [nmocap, 3] (the coaster in Cup Place); stored with qpos for rendering."""
+        return state.data.mocap_pos
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({self.config})"
+
+
+def nan_guard(qpos: jax.Array, qvel: jax.Array) -> jax.Array:
+    """True where the world has blown up (any NaN/inf in qpos or qvel)."""
+    return ~(jnp.all(jnp.isfinite(qpos)) & jnp.all(jnp.isfinite(qvel)))
+
+
+def auto_reset_step(env: Env, state: State, action: jax.Array, key: jax.Array) -> State:
+    """step; where the new state is done, swap in `env.reset(key)` tree-wise.
+
+    The returned `done`, `reward` and `metrics` are those of the step that just happened (so a caller
+    sees the episode end), while `data`, `obs` and `info` already belong to the fresh episode.
+    Under vmap both branches are computed (a select, not a branch), which costs one reset per step.
+    """
+    new = env.step(state, action)
+    fresh = env.reset(key)
+    pick = lambda a, b: jnp.where(new.done, a, b)  # noqa: E731
+    return new.replace(
+        data=jax.tree.map(pick, fresh.data, new.data),
+        obs=pick(fresh.obs, new.obs),
+        info=jax.tree.map(pick, fresh.info, new.info),
+    )
+
+
+def batch_reset(env: Env, keys: jax.Array) -> State:
+    """keys [B, 2] -> State with batch axis B (jitted: its outputs are committed device arrays, as a
+    compiled rollout's outputs are, so feeding either to the rollout hits the same compiled program)."""
+    return _jit_batch_reset(env)(keys)
+
+
+@functools.lru_cache(maxsize=None)
+def _jit_batch_reset(env: Env) -> Callable:
+    return jax.jit(jax.vmap(env.reset))
+
+
+def batch_step(env: Env, states: State, actions: jax.Array) -> State:
+    """States [B], actions [B, 10] -> States [B]."""
+    return jax.vmap(env.step)(states, actions)
+
+
+def transition_record(env: Env, state: State, action: jax.Array) -> dict:
+    """What a rollout keeps per step: the observation the action was chosen from and what followed."""
+    return {
+        "obs": state.obs,
+        "action": action,
+        "qpos": state.data.qpos,
+        "qvel": state.data.qvel,
+        "mocap_pos": env.mocap_pos(state).reshape(-1),
+    }
+
+
+@functools.lru_cache(maxsize=None)
+def rollout_fn(env: Env, policy: Callable, n_steps: int) -> Callable:
+    """Compiled batched rollout `jit(vmap(scan(policy -> step)))` over `n_steps` control steps.
+
+    policy(state, key, *policy_args) -> action[10], pure. Returns run(states[B], keys[B, 2], *args[B])
+    -> (final states[B], traj) with traj[k] of shape [B, n_steps, ...]:
+      obs, action, qpos, qvel, mocap_pos  (before the step),
+      reward, done, success               (after the step).
+    Cached on (env, policy, n_steps) so every caller in a process shares one compiled program;
+    call it repeatedly on its own output to roll out longer horizons in chunks.
+    """
+
+    def one(state: State, key: jax.Array, *args):
+        def body(s, k):
+            a = policy(s, k, *args)
+            rec = transition_record(env, s, a)
+            s2 = env.step(s, a)
+            rec.update(reward=s2.reward, done=s2.done, success=s2.info["success"])
+            return s2, rec
+
+        return jax.lax.scan(body, state, jax.random.split(key, n_steps))
+
+    return jax.jit(jax.vmap(one))

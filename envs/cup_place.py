@@ -1,0 +1,160 @@
+"""Cup Place: pick up a stationary cup and set it down, upright, centred on a randomly placed coaster.
+
+Scene (world frame, metres, z up, origin on the table): one cup (cylinder r 3.5 cm, half-height 5 cm,
+0.1 kg) with ordinary table friction (condim 3, mu 1); the coaster is a visual mocap disc (r 4.5 cm)
+moved per episode through `data.mocap_pos` (per-env data, no batched model). The cup is drawn in
+`cup_region` and the coaster in `coaster_region` (x_lo, x_hi, y_lo, y_hi), which do not overlap.
+
+Observation (flat float32, world frame), in this order:
+  tcp_pos    [3]  TCP position (m)
+  tcp_rot6d  [6]  TCP rotation, first two columns of R (approach axis = third column)
+  fingers    [2]  left/right finger slide positions (m); 0 closed, 0.065 fully open
+  cup_pos    [3]  cup centre (m)
+  cup_vel    [3]  cup linear velocity (m/s)
+  goal_pos   [2]  coaster centre xy (m)
+D = 19.
+
+Success (checked every step, latched in info["success"]): cup centre within `success_radius` (2 cm)
+of the coaster centre in xy, upright (R_zz > 0.95), resting (speed < 5 cm/s, standing on the table)
+and released (fingers opened clear of it, or the TCP > 9 cm away).
+
+info: step [] int32; ctrl [7]; setpoint [3]; grip []; success/truncated [] bool; goal [2]; rng [2].
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import mujoco
+from mujoco import mjx
+
+from envs import assets, gripper
+from envs.base import Env, State, as_raw_key, nan_guard
+from secd_jax import _validate as V
+
+
+@dataclasses.dataclass(frozen=True)
+class CupPlaceConfig:
+    episode_length: int = 120  # control steps (6 s at 20 Hz)
+    ctrl_dt: float = 0.05
+    sim_dt: float = 0.005
+    action_scale: float = 0.04
+    success_radius: float = 0.02  # m
+    cup_region: tuple = (-0.14, -0.02, -0.12, 0.12)  # x_lo, x_hi, y_lo, y_hi
+    coaster_region: tuple = (0.1, 0.22, -0.12, 0.12)
+    workspace_lo: tuple = (-0.35, -0.3, 0.03)
+    workspace_hi: tuple = (0.4, 0.3, 0.35)
+    gripper_home: tuple = (0.04, 0.0, 0.2)
+
+    def __post_init__(self):
+        V.check_int("episode_length", self.episode_length, min_value=1)
+        V.check_float("ctrl_dt", self.ctrl_dt, low=0.0, low_inclusive=False, high=1.0)
+        V.check_float("sim_dt", self.sim_dt, low=0.0, low_inclusive=False, high=self.ctrl_dt)
+        ratio = self.ctrl_dt / self.sim_dt
+        if abs(ratio - round(ratio)) > 1e-6:
+            raise ValueError(f"ctrl_dt must be an integer multiple of sim_dt; got {self.ctrl_dt} / {self.sim_dt}")
+        V.check_float("action_scale", self.action_scale, low=0.0, low_inclusive=False, high=0.2)
+        V.check_float("success_radius", self.success_radius, low=0.0, low_inclusive=False, high=0.1)
+        for name in ("cup_region", "coaster_region"):
+            r = getattr(self, name)
+            if len(r) != 4 or not (r[0] <= r[1] and r[2] <= r[3]):
+                raise ValueError(f"{name} must be (x_lo, x_hi, y_lo, y_hi) with lo <= hi; got {r!r}")
+        for name in ("workspace_lo", "workspace_hi", "gripper_home"):
+            if len(getattr(self, name)) != 3:
+                raise ValueError(f"{name} must have 3 entries (x, y, z); got {getattr(self, name)!r}")
+
+    @property
+    def n_substeps(self) -> int:
+        return int(round(self.ctrl_dt / self.sim_dt))
+
+
+def default_config() -> CupPlaceConfig:
+    return CupPlaceConfig()
+
+
+def _uniform_in(key, region):
+    lo = jnp.array([region[0], region[2]])
+    hi = jnp.array([region[1], region[3]])
+    return jax.random.uniform(key, (2,), minval=lo, maxval=hi)
+
+
+class CupPlace(Env):
+    name = "cup_place"
+
+    def __init__(self, config: CupPlaceConfig | None = None):
+        self.config = cfg = config or default_config()
+        self.mj_model = mujoco.MjModel.from_xml_string(assets.cup_place_xml())
+        self.mj_model.opt.timestep = cfg.sim_dt
+        self.mjx_model = mjx.put_model(self.mj_model, impl="jax")
+        self.obs_sizes = {"tcp_pos": 3, "tcp_rot6d": 6, "fingers": 2, "cup_pos": 3, "cup_vel": 3, "goal_pos": 2}
+
+    def reset(self, key: jax.Array) -> State:
+        cfg = self.config
+        key = as_raw_key(key)
+        k_cup, k_coaster, k_yaw, k_home, k_ep = jax.random.split(key, 5)
+        cup_xy = _uniform_in(k_cup, cfg.cup_region)
+        goal = _uniform_in(k_coaster, cfg.coaster_region)
+        cup = gripper.cup_qpos(jnp.concatenate([cup_xy, jnp.array([assets.CUP_HALF_HEIGHT])]),
+                               jax.random.uniform(k_yaw, (), minval=-jnp.pi, maxval=jnp.pi))
+        home = jnp.array(cfg.gripper_home) + jax.random.uniform(k_home, (3,), minval=-0.03, maxval=0.03)
+        qpos = jnp.concatenate([home, jnp.zeros(3), jnp.full(2, assets.FINGER_OPEN), cup])
+        qvel = jnp.zeros(self.mj_model.nv)
+        ctrl = gripper.home_ctrl(home)
+        mocap = jnp.concatenate([goal, jnp.zeros(1)])[None]
+        data = mjx.make_data(self.mjx_model).replace(qpos=qpos, qvel=qvel, ctrl=ctrl, mocap_pos=mocap)
+        info = {
+            "step": jnp.zeros((), jnp.int32),
+            "ctrl": ctrl,
+            "setpoint": home,
+            "grip": jnp.zeros(()),
+            "success": jnp.array(False),
+            "truncated": jnp.array(False),
+            "goal": goal,
+            "rng": k_ep,
+        }
+        return State(data=data, obs=self._obs(qpos, qvel, goal), reward=jnp.zeros(()), done=jnp.array(False),
+                     metrics=self._metrics(info, qpos, goal), info=info)
+
+    def step(self, state: State, action: jax.Array) -> State:
+        cfg, info = self.config, state.info
+        lo, hi = jnp.array(cfg.workspace_lo), jnp.array(cfg.workspace_hi)
+        target, sp = gripper.action_to_ctrl(info["ctrl"], info["setpoint"], action, cfg.action_scale, lo, hi)
+        prev, n_sub = info["ctrl"], cfg.n_substeps
+
+        def substep(data, i):
+            data = data.replace(ctrl=gripper.interpolated_ctrl(prev, target, i, n_sub))
+            return mjx.step(self.mjx_model, data), None
+
+        data, _ = jax.lax.scan(substep, state.data, jnp.arange(n_sub, dtype=jnp.float32))
+        qpos, qvel, goal = data.qpos, data.qvel, info["goal"]
+        success = info["success"] | self.placed(qpos, qvel, goal)
+        step = info["step"] + 1
+        truncated = step >= cfg.episode_length
+        info = dict(info, step=step, ctrl=target, setpoint=sp, grip=gripper.sanitize_action(action)[9],
+                    success=success, truncated=truncated)
+        return State(data=data, obs=self._obs(qpos, qvel, goal), reward=success.astype(jnp.float32),
+                     done=success | truncated | nan_guard(qpos, qvel), metrics=self._metrics(info, qpos, goal),
+                     info=info)
+
+    def placed(self, qpos, qvel, goal) -> jax.Array:
+        """The success predicate of one step (before latching)."""
+        pos, _, vel, rzz = gripper.cup_state(qpos, qvel, 0)
+        centred = jnp.linalg.norm(pos[:2] - goal) < self.config.success_radius
+        resting = (jnp.linalg.norm(vel) < 0.05) & (pos[2] < assets.CUP_HALF_HEIGHT + 0.01)
+        return centred & (rzz > 0.95) & resting & gripper.cup_released(qpos, pos)
+
+    def obs_dict(self, qpos, qvel, goal) -> dict[str, jax.Array]:
+        pos, _, vel, _ = gripper.cup_state(qpos, qvel, 0)
+        return dict(gripper.robot_obs(qpos), cup_pos=pos, cup_vel=vel, goal_pos=goal)
+
+    def _obs(self, qpos, qvel, goal) -> jax.Array:
+        return jnp.concatenate(list(self.obs_dict(qpos, qvel, goal).values())).astype(jnp.float32)
+
+    def _metrics(self, info, qpos, goal) -> dict:
+        pos = qpos[gripper.N_ROBOT_Q:gripper.N_ROBOT_Q + 3]
+        return {
+            "success": info["success"].astype(jnp.float32),
+            "goal_distance": jnp.linalg.norm(pos[:2] - goal).astype(jnp.float32),
+        }
