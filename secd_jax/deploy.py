@@ -1,0 +1,91 @@
+"""A stateful controller for a robot or a simulator at 20 Hz, kept outside the pure policy.
+
+    ctrl = ChunkedController(policy, params, obs_norm, action_norm, key)
+    ctrl.reset()                         # new episode: empty history and queue
+    action = ctrl.act(obs)               # one command per control tick, in the robot's units
+                                         # (the first obs of an episode fills the whole history)
+
+It keeps the n_obs_steps observation history, calls the policy when its queue of actions is empty
+(ONE network evaluation per chunk), and executes `n_execute` (8) of the `horizon` (16) commands,
+starting at plan index n_obs_steps - 1 (the chunk's step aligned with the newest observation, as in
+Diffusion Policy). `last_clock` holds the predicted clock phi `[H]` of the current chunk for
+inspection. The closed-loop evaluator (`secd_jax.evaluate`) does the same inside one compiled scan.
+"""
+
+from __future__ import annotations
+
+import collections
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from secd_jax import normalizer
+from secd_jax._validate import check_finite, check_int
+from secd_jax.policies.base import Policy
+
+
+class ChunkedController:
+    def __init__(
+        self,
+        policy: Policy,
+        params: Any,
+        obs_norm: Any,
+        action_norm: Any,
+        key: jax.Array,
+        *,
+        n_execute: int = 8,
+        start_index: int | None = None,
+    ):
+        self.policy = policy
+        self.params = params
+        self.obs_norm = obs_norm
+        self.action_norm = action_norm
+        self.n_execute = check_int("n_execute", n_execute, min_value=1, max_value=policy.horizon)
+        self.start_index = policy.n_obs_steps - 1 if start_index is None else check_int("start_index", start_index, min_value=0)
+        if self.start_index + self.n_execute > policy.horizon:
+            raise ValueError(
+                f"start_index + n_execute must be <= horizon {policy.horizon}; got {self.start_index} + {self.n_execute}"
+            )
+        self._key = key
+        self._history: collections.deque = collections.deque(maxlen=policy.n_obs_steps)
+        self._queue: collections.deque = collections.deque()
+        self.last_clock: np.ndarray | None = None
+        self.last_chunk: np.ndarray | None = None
+        self.num_policy_calls = 0
+
+        def plan(params, history, key):
+            obs = normalizer.normalize(obs_norm, history)[None]  # [1, n_obs, Do]
+            actions, phi = policy.sample_fn(params, obs, key, return_clock=True)
+            return normalizer.unnormalize(action_norm, actions[0]), phi[0]
+
+        self._plan = jax.jit(plan)
+
+    def reset(self) -> None:
+        """Start an episode: history and action queue are emptied (the next obs is repeated)."""
+        self._history.clear()
+        self._queue.clear()
+
+    def _check(self, obs):
+        obs = np.asarray(obs, np.float32)
+        dim = self.policy.obs_spec[0][1][0]
+        if obs.shape != (dim,):
+            raise ValueError(f"obs must have shape [{dim}]; got {list(obs.shape)}")
+        check_finite("obs", obs)
+        return obs
+
+    def act(self, obs: Any) -> np.ndarray:
+        """Push the newest observation and return the next command `[Da]` (unnormalised)."""
+        obs = self._check(obs)
+        if not self._history:  # first frame of an episode: repeat it over the whole history
+            self._history.extend([obs] * self.policy.n_obs_steps)
+        else:
+            self._history.append(obs)
+        if not self._queue:
+            self._key, sub = jax.random.split(self._key)
+            chunk, phi = self._plan(self.params, jnp.asarray(np.stack(self._history)), sub)
+            self.last_chunk, self.last_clock = np.asarray(chunk), np.asarray(phi)
+            self.num_policy_calls += 1
+            self._queue.extend(self.last_chunk[self.start_index : self.start_index + self.n_execute])
+        return self._queue.popleft()

@@ -1,0 +1,198 @@
+"""The one policy surface every method implements, and the network pieces they share.
+
+A `Policy` bundles pure functions with a method's config:
+
+    policy = secd.make(SECDConfig(variant="D"), obs_spec={"state": (20,)}, action_dim=10)
+    params = policy.init(key)                                  # {'encoder': ..., 'unet': ..., ...}
+    loss, metrics = policy.loss(params, batch, key)             # batch: {'obs', 'actions' [B, H, Da]}
+    actions = policy.sample(params, obs, key)                   # [B, H, Da], normalised space
+    policy.nfe                                                  # network evaluations per chunk
+
+Observations and actions are in the normalised space of the training set (the trainer and evaluator
+own the normalisers). `obs` is a dict {key: [B, n_obs_steps, *shape]} or, for a single-key spec, the
+array itself. `Policy.sample` validates concrete inputs and runs a cached jitted function;
+`Policy.sample_fn` / `loss_fn` are the raw pure functions for composing inside larger compiled
+programs (the trainer's step, the evaluator's scan).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable, Mapping
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from secd_jax import _validate as V
+from secd_jax.nn import encoders, layers, unet
+
+ObsSpec = Mapping[str, tuple[int, ...]]
+COMPUTE_DTYPES = (None, "float32", "bfloat16", "float64")
+
+
+def normalize_obs_spec(obs_spec: Any) -> tuple[tuple[str, tuple[int, ...]], ...]:
+    """{key: per-step shape} -> a sorted-by-insertion tuple of (key, shape); low-dim keys are (D,), images (H, W, 3)."""
+    if isinstance(obs_spec, int):
+        obs_spec = {"state": (obs_spec,)}
+    if not isinstance(obs_spec, Mapping) or not obs_spec:
+        raise ValueError(f"obs_spec must be a non-empty mapping {{key: per-step shape}}; got {obs_spec!r}")
+    out = []
+    for key, shape in obs_spec.items():
+        shape = (shape,) if isinstance(shape, int) else tuple(int(s) for s in shape)
+        if len(shape) not in (1, 3) or any(s < 1 for s in shape) or (len(shape) == 3 and shape[-1] != 3):
+            raise ValueError(f"obs_spec[{key!r}] must be (dim,) for a low-dim key or (H, W, 3) for RGB; got {shape}")
+        out.append((str(key), shape))
+    return tuple(out)
+
+
+@dataclasses.dataclass(frozen=True)
+class NetworkConfig:
+    """The generator network shared by every method: encoder + DP's conditional U-Net.
+
+    down_dims, kernel_size, n_groups, embed_dim, cond_predict_scale: DP's ConditionalUnet1D knobs.
+    mlp_dims: optional state-MLP widths of the encoder (() = DP's low-dim convention).
+    image_*: the ResNet image encoder (used only for image keys in the obs spec).
+    compute_dtype: None/'float32' or 'bfloat16' (float32 params, bf16 matmuls/convs).
+    conv_impl: 'xla', 'im2col' (same numbers) or 'auto': im2col on CPU, where XLA's convolutions
+      inside `lax.scan`/while loops run about 6x slower than outside them (measured), else 'xla'.
+    """
+
+    down_dims: tuple[int, ...] = (256, 512, 1024)
+    kernel_size: int = 5
+    n_groups: int = 8
+    embed_dim: int = 256
+    cond_predict_scale: bool = True
+    mlp_dims: tuple[int, ...] = ()
+    image_widths: tuple[int, ...] = (64, 128, 256, 512)
+    image_feature_dim: int = 64
+    compute_dtype: str | None = None
+    conv_impl: str = "auto"
+    fuse_film: bool = False
+
+    def __post_init__(self):
+        dims = tuple(V.check_int(f"NetworkConfig.down_dims[{i}]", d, min_value=1) for i, d in enumerate(self.down_dims))
+        if not dims:
+            raise ValueError("NetworkConfig.down_dims must have at least one level")
+        object.__setattr__(self, "down_dims", dims)
+        object.__setattr__(self, "mlp_dims", tuple(self.mlp_dims))
+        object.__setattr__(self, "image_widths", tuple(self.image_widths))
+        if self.conv_impl not in ("auto", "xla", "im2col"):
+            raise ValueError(f"NetworkConfig.conv_impl must be 'auto', 'xla' or 'im2col'; got {self.conv_impl!r}")
+        if self.compute_dtype not in COMPUTE_DTYPES:
+            raise ValueError(f"NetworkConfig.compute_dtype must be one of {COMPUTE_DTYPES}; got {self.compute_dtype!r}")
+
+    def resolved_conv_impl(self) -> str:
+        if self.conv_impl != "auto":
+            return self.conv_impl
+        return "im2col" if jax.default_backend() == "cpu" else "xla"
+
+    def encoder_config(self, obs_spec, n_obs_steps: int) -> encoders.EncoderConfig:
+        low = tuple((k, s[0]) for k, s in obs_spec if len(s) == 1)
+        images = tuple(k for k, s in obs_spec if len(s) == 3)
+        return encoders.EncoderConfig(
+            low_dim=low,
+            image_keys=images,
+            n_obs_steps=n_obs_steps,
+            mlp_dims=self.mlp_dims if low else (),
+            image_widths=self.image_widths,
+            image_feature_dim=self.image_feature_dim,
+        )
+
+    def unet_config(self, action_dim: int, global_cond_dim: int, *, second_index_embedding: bool = False) -> unet.UNetConfig:
+        return unet.UNetConfig(
+            input_dim=action_dim,
+            global_cond_dim=global_cond_dim,
+            diffusion_step_embed_dim=self.embed_dim,
+            down_dims=self.down_dims,
+            kernel_size=self.kernel_size,
+            n_groups=self.n_groups,
+            cond_predict_scale=self.cond_predict_scale,
+            second_index_embedding=second_index_embedding,
+            conv_impl=self.resolved_conv_impl(),
+            compute_dtype=self.compute_dtype,
+            fuse_film=self.fuse_film,
+        )
+
+
+def check_horizon(name: str, horizon: int, num_levels: int) -> int:
+    """The U-Net halves the time axis num_levels-1 times: H must be divisible by 2**(levels-1)."""
+    horizon = V.check_int(name, horizon, min_value=2)
+    factor = 2 ** (num_levels - 1)
+    if horizon % factor:
+        raise ValueError(f"{name} must be divisible by {factor} (the U-Net downsamples {num_levels - 1} times); got {horizon}")
+    return horizon
+
+
+def validate_obs(encoder_cfg: encoders.EncoderConfig, obs: Any) -> int:
+    """Shape / dtype / finiteness checks on concrete observations; returns the batch size."""
+    return encoders._check_obs(encoder_cfg, encoders._as_dict(encoder_cfg, obs))
+
+
+def validate_actions(actions: Any, horizon: int, action_dim: int) -> None:
+    V.check_shape("batch['actions']", actions, (None, horizon, action_dim), "[B, H, Da]")
+    if np.dtype(getattr(actions, "dtype", np.float32)).kind != "f":
+        raise ValueError(f"batch['actions'] must be a float array; got dtype {actions.dtype}")
+    V.check_finite("batch['actions']", actions)
+
+
+def zero_linear(in_features: int, out_features: int, dtype=jnp.float32) -> dict:
+    """A Linear layer with zero weight and bias (SECD's heads start at a uniform clock and zero curve)."""
+    p = layers.init_linear(jax.random.PRNGKey(0), in_features, out_features, dtype=dtype)
+    return jax.tree.map(jnp.zeros_like, p)
+
+
+def resample_time(values: jax.Array, length: int) -> jax.Array:
+    """Linear resampling along axis -2: `[..., T, C]` -> `[..., length, C]` (endpoints kept)."""
+    from secd_jax import curve
+
+    if values.shape[-2] == length:
+        return values
+    return curve.evaluate_unchecked(values, curve.uniform_samples(length, values.dtype))
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Policy:
+    """A method behind the common surface (see the module docstring). Hashable by identity."""
+
+    name: str
+    cfg: Any
+    obs_spec: tuple[tuple[str, tuple[int, ...]], ...]
+    action_dim: int
+    horizon: int
+    n_obs_steps: int
+    nfe: int
+    init_fn: Callable[[jax.Array], Any]
+    loss_fn: Callable[[Any, Mapping[str, Any], jax.Array], tuple[jax.Array, dict]]
+    sample_fn: Callable[..., Any]
+    encoder_cfg: encoders.EncoderConfig
+    extras: Mapping[str, Callable] = dataclasses.field(default_factory=dict)
+
+    def init(self, key: jax.Array):
+        return self.init_fn(key)
+
+    def validate_batch(self, batch: Mapping[str, Any]) -> None:
+        if not isinstance(batch, Mapping) or "obs" not in batch or "actions" not in batch:
+            raise ValueError("batch must be a dict with 'obs' and 'actions'")
+        b = validate_obs(self.encoder_cfg, batch["obs"])
+        validate_actions(batch["actions"], self.horizon, self.action_dim)
+        if np.shape(batch["actions"])[0] != b:
+            raise ValueError(f"batch['actions'] has batch {np.shape(batch['actions'])[0]} but obs has {b}")
+
+    def loss(self, params, batch: Mapping[str, Any], key: jax.Array):
+        self.validate_batch(batch)
+        return self._jitted("loss", self.loss_fn)(params, batch, key)
+
+    def sample(self, params, obs, key: jax.Array, **kwargs):
+        validate_obs(self.encoder_cfg, obs)
+        fn = self._jitted(("sample",) + tuple(sorted(kwargs.items())), lambda p, o, k: self.sample_fn(p, o, k, **kwargs))
+        return fn(params, obs, key)
+
+    def _jitted(self, name, fn):
+        cache = self.__dict__.setdefault("_jit_cache", {})
+        if name not in cache:
+            cache[name] = jax.jit(fn)
+        return cache[name]
+
+    def param_count(self, params) -> int:
+        return layers.count_params(params)

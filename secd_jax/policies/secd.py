@@ -1,0 +1,208 @@
+"""SECD and its ablations (SECD.md sections 1, 5, 7) as one policy with variant switches.
+
+    variant D: learned clock, loss = drift + lambda_phi clock + lambda_Q curve   (SECD, complete)
+    variant C: learned clock, drift only                                          (w/o alignment)
+    variant B: uniform clock h/(H-1), no clock head, drift + curve                (fixed clock)
+    variant A: the U-Net's output is the chunk, drift only                        (Native Drifting)
+
+Generator: encoder E(o) -> c [B, G]; the U-Net takes a latent z ~ N(0, I) `[H, Da]`, a constant index
+(0) and c, and returns per-time-step features `[H, d0]` (the input of DP's final 1x1 conv). Two
+zero-initialised linear heads read them: the curve head gives `[H, Da]` values resampled linearly to L
+knots, the clock head gives H values resampled to H-1 logits (zero logits = uniform clock). Both come
+from ONE network evaluation. Training draws K candidates per observation in one batched call.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Mapping
+
+import jax
+import jax.numpy as jnp
+
+from secd_jax import _validate as V
+from secd_jax import clock as clock_lib
+from secd_jax import decoder, drifting, losses
+from secd_jax.nn import encoders, layers, unet
+from secd_jax.policies.base import NetworkConfig, Policy, check_horizon, normalize_obs_spec, resample_time, zero_linear
+
+VARIANTS = ("A", "B", "C", "D")
+
+
+@dataclasses.dataclass(frozen=True)
+class SECDConfig:
+    """SECD hyper-parameters (defaults: the paper's simulation settings, SECD.md section 8).
+
+    variant: 'A' | 'B' | 'C' | 'D' (see the module docstring).
+    horizon: H, commands per chunk (divisible by 2**(levels-1) = 4 for the default U-Net).
+    n_obs_steps: observation history (2).
+    num_knots: L, curve knots (None = H).
+    num_candidates: K generated samples per observation in training (8).
+    eps, eta: clock floor and alignment smoothing (1e-4 each); eps < 1/(H-1).
+    lambda_clock, lambda_curve: Eq. 12 weights (used by D; B uses lambda_curve; A and C use neither).
+    num_curve_samples: J (None = H).
+    temperatures: drifting kernel temperatures.
+    per_timestep_drift: the per-time-step drifting variant instead of the flattened one.
+    network: the encoder + U-Net settings.
+    """
+
+    variant: str = "D"
+    horizon: int = 16
+    n_obs_steps: int = 2
+    num_knots: int | None = None
+    num_candidates: int = 8
+    eps: float = 1e-4
+    eta: float = 1e-4
+    lambda_clock: float = 1.0
+    lambda_curve: float = 1.0
+    num_curve_samples: int | None = None
+    temperatures: tuple[float, ...] = drifting.DEFAULT_TEMPERATURES
+    per_timestep_drift: bool = False
+    network: NetworkConfig = NetworkConfig()
+
+    def __post_init__(self):
+        if self.variant not in VARIANTS:
+            raise ValueError(f"SECDConfig.variant must be one of {VARIANTS}; got {self.variant!r}")
+        if not isinstance(self.network, NetworkConfig):
+            raise ValueError(f"SECDConfig.network must be a NetworkConfig; got {type(self.network).__name__}")
+        check_horizon("SECDConfig.horizon", self.horizon, len(self.network.down_dims))
+        V.check_int("SECDConfig.n_obs_steps", self.n_obs_steps, min_value=1)
+        if self.num_knots is not None:
+            V.check_int("SECDConfig.num_knots", self.num_knots, min_value=2)
+        if self.num_curve_samples is not None:
+            V.check_int("SECDConfig.num_curve_samples", self.num_curve_samples, min_value=2)
+        V.check_int("SECDConfig.num_candidates", self.num_candidates, min_value=1)
+        V.check_float("SECDConfig.eps", self.eps, low=0.0, high=1.0 / (self.horizon - 1), high_inclusive=False)
+        V.check_float("SECDConfig.eta", self.eta, low=0.0)
+        V.check_float("SECDConfig.lambda_clock", self.lambda_clock, low=0.0)
+        V.check_float("SECDConfig.lambda_curve", self.lambda_curve, low=0.0)
+        temps = tuple(self.temperatures)
+        if not temps:
+            raise ValueError("SECDConfig.temperatures must be non-empty")
+        for t in temps:
+            V.check_float("SECDConfig.temperatures", t, low=0.0, low_inclusive=False)
+        object.__setattr__(self, "temperatures", temps)
+
+    @property
+    def knots(self) -> int:
+        return self.horizon if self.num_knots is None else self.num_knots
+
+    @property
+    def learned_clock(self) -> bool:
+        return self.variant in ("C", "D")
+
+    @property
+    def uses_heads(self) -> bool:
+        return self.variant != "A"
+
+    @property
+    def effective_lambdas(self) -> tuple[float, float]:
+        """(lambda_clock, lambda_curve) actually used by this variant."""
+        return {"D": (self.lambda_clock, self.lambda_curve), "C": (0.0, 0.0), "B": (0.0, self.lambda_curve), "A": (0.0, 0.0)}[
+            self.variant
+        ]
+
+
+def make(cfg: SECDConfig, obs_spec: Any, action_dim: int) -> Policy:
+    """Build the SECD policy (any variant) for observations `obs_spec` and `action_dim`-D actions."""
+    if not isinstance(cfg, SECDConfig):
+        raise ValueError(f"cfg must be a SECDConfig; got {type(cfg).__name__}")
+    spec = normalize_obs_spec(obs_spec)
+    action_dim = V.check_int("action_dim", action_dim, min_value=1)
+    enc_cfg = cfg.network.encoder_config(spec, cfg.n_obs_steps)
+    unet_cfg = cfg.network.unet_config(action_dim, encoders.feature_dim(enc_cfg))
+    h, da, d0 = cfg.horizon, action_dim, cfg.network.down_dims[0]
+
+    def init_fn(key):
+        k_enc, k_unet = jax.random.split(key)
+        net = unet.init(k_unet, unet_cfg)
+        params = {"encoder": encoders.init(k_enc, enc_cfg), "unet": net}
+        if cfg.uses_heads:
+            # The heads replace DP's final 1x1 conv, so it is not a parameter of B/C/D.
+            net["final"] = {"block": net["final"]["block"]}
+            params["heads"] = {"curve": zero_linear(d0, da)}
+            if cfg.learned_clock:
+                params["heads"]["clock"] = zero_linear(d0, 1)
+        return params
+
+    def generate(params, obs, z):
+        """obs batch B, z `[B, K, H, Da]` -> dict of coeffs/logits/actions `[B, K, ...]` (one U-Net call)."""
+        cond = encoders.apply(params["encoder"], enc_cfg, obs)  # [B, G]
+        b, k = z.shape[:2]
+        cond = jnp.repeat(cond, k, axis=0)
+        index = jnp.zeros((b * k,), jnp.float32)  # one-step generator: a constant index
+        sample = z.reshape(b * k, h, da)
+        out = {}
+        if not cfg.uses_heads:
+            actions = unet.apply(params["unet"], unet_cfg, sample, index, cond)
+            out["actions"] = actions.reshape(b, k, h, da)
+            return out
+        feats = unet.apply_features(params["unet"], unet_cfg, sample, index, cond)  # [BK, H, d0]
+        feats = feats.astype(jnp.float32)
+        coeffs = resample_time(layers.linear(params["heads"]["curve"], feats), cfg.knots)  # [BK, L, Da]
+        out["coeffs"] = coeffs.reshape(b, k, cfg.knots, da)
+        if cfg.learned_clock:
+            logits = resample_time(layers.linear(params["heads"]["clock"], feats), h - 1)[..., 0]  # [BK, H-1]
+            out["logits"] = logits.reshape(b, k, h - 1)
+            out["phi"] = clock_lib.nodes_from_increments(
+                cfg.eps + (1.0 - (h - 1) * cfg.eps) * jax.nn.softmax(out["logits"], axis=-1)
+            )
+            out["actions"] = decoder.decode(out["coeffs"], out["logits"], cfg.eps)
+        else:
+            out["phi"] = jnp.broadcast_to(clock_lib.uniform_nodes(h), (b, k, h))
+            out["actions"] = decoder.decode_uniform(out["coeffs"], h)
+        return out
+
+    def _batch_size(obs):
+        leaf = jax.tree_util.tree_leaves(obs)[0]
+        return leaf.shape[0]
+
+    def loss_fn(params, batch, key):
+        expert = jnp.asarray(batch["actions"], jnp.float32)
+        b = expert.shape[0]
+        z = jax.random.normal(key, (b, cfg.num_candidates, h, da), jnp.float32)
+        out = generate(params, batch["obs"], z)
+        lam_clock, lam_curve = cfg.effective_lambdas
+        loss, metrics = losses.secd_objective(
+            out["actions"],
+            expert,
+            coeffs=out.get("coeffs"),
+            phi=out.get("phi") if cfg.learned_clock else None,
+            eps=cfg.eps,
+            eta=cfg.eta,
+            lambda_clock=lam_clock,
+            lambda_curve=lam_curve,
+            num_curve_samples=cfg.num_curve_samples,
+            temperatures=cfg.temperatures,
+            per_timestep=cfg.per_timestep_drift,
+            uniform_clock=not cfg.learned_clock,
+        )
+        if "phi" in out:
+            metrics["clock_min_increment"] = jnp.min(jnp.diff(out["phi"], axis=-1))
+        return loss, metrics
+
+    def sample_fn(params, obs, key, *, return_clock: bool = False):
+        """ONE latent per observation, ONE network evaluation: actions `[B, H, Da]` (and phi `[B, H]`)."""
+        b = _batch_size(obs)
+        z = jax.random.normal(key, (b, 1, h, da), jnp.float32)
+        out = generate(params, obs, z)
+        actions = out["actions"][:, 0]
+        if return_clock:
+            phi = out["phi"][:, 0] if "phi" in out else jnp.broadcast_to(clock_lib.uniform_nodes(h), (b, h))
+            return actions, phi
+        return actions
+
+    return Policy(
+        name=f"secd-{cfg.variant}",
+        cfg=cfg,
+        obs_spec=spec,
+        action_dim=da,
+        horizon=h,
+        n_obs_steps=cfg.n_obs_steps,
+        nfe=1,
+        init_fn=init_fn,
+        loss_fn=loss_fn,
+        sample_fn=sample_fn,
+        encoder_cfg=enc_cfg,
+        extras={"generate": generate},
+    )

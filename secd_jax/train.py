@@ -1,0 +1,170 @@
+"""One trainer for every policy: a jitted step (loss -> grads -> AdamW -> EMA), scanned many times per
+host iteration, with a thin host loop for logging, evaluation and checkpoints.
+
+    step:       (TrainState, batch) -> (TrainState, metrics)
+    iteration:  lax.scan of `steps_per_iter` steps; each draws its batch on the device from `data`
+    seeds:      `jax.vmap(iteration, in_axes=(0, None))` trains N seeds in one compiled program
+
+`train_state = init_state(policy, cfg, key)` is a pure function of its key, so a run is a pure function
+of (config, key, data). The update is skipped (and counted) when the loss or any gradient is not finite.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable, Mapping, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from secd_jax import _validate as V
+from secd_jax import ema as ema_lib
+from secd_jax import optim
+from secd_jax.policies.base import Policy
+
+SCHEDULES = ("cosine", "constant")
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Optimisation settings (defaults: SECD.md section 8 / DP's state-based runs).
+
+    steps: total optimiser steps N (the cosine schedule decays to 0 at N).
+    batch_size: observations per step (each gets K candidates inside the SECD loss).
+    steps_per_iter: steps fused into one compiled `lax.scan` between host interactions.
+    lr, betas, weight_decay, clip_norm: AdamW (PyTorch semantics); encoder_lr: lr of the 'encoder'
+      subtree (None = lr; the paper's image runs use 1e-5).
+    warmup: linear warm-up steps W; schedule: 'cosine' (with warm-up) or 'constant'.
+    ema_power, ema_max_decay: DP's EMA; the EMA parameters are evaluated and checkpointed.
+    max_offset: temporal-offset augmentation (0 = off; the paper's robot runs use 4).
+    seeds: independent seeds trained together (vmap) in one program.
+    """
+
+    steps: int = 100_000
+    batch_size: int = 100
+    steps_per_iter: int = 100
+    lr: float = 1e-4
+    encoder_lr: float | None = None
+    betas: tuple[float, float] = (0.95, 0.999)
+    weight_decay: float = 1e-6
+    clip_norm: float | None = None
+    warmup: int = 500
+    schedule: str = "cosine"
+    ema_power: float = 0.75
+    ema_max_decay: float = 0.9999
+    max_offset: int = 0
+    seeds: int = 1
+
+    def __post_init__(self):
+        V.check_int("TrainConfig.steps", self.steps, min_value=1)
+        V.check_int("TrainConfig.batch_size", self.batch_size, min_value=1)
+        V.check_int("TrainConfig.steps_per_iter", self.steps_per_iter, min_value=1)
+        V.check_int("TrainConfig.warmup", self.warmup, min_value=0)
+        V.check_int("TrainConfig.max_offset", self.max_offset, min_value=0)
+        V.check_int("TrainConfig.seeds", self.seeds, min_value=1)
+        if self.schedule not in SCHEDULES:
+            raise ValueError(f"TrainConfig.schedule must be one of {SCHEDULES}; got {self.schedule!r}")
+        object.__setattr__(self, "betas", tuple(self.betas))
+        # Build once so bad optimiser / EMA values fail here, naming TrainConfig's fields.
+        self.adamw()
+        self.ema()
+
+    def adamw(self) -> optim.AdamWConfig:
+        groups = {} if self.encoder_lr is None else {"encoder": self.encoder_lr}
+        return optim.AdamWConfig(
+            lr=self.lr, betas=self.betas, weight_decay=self.weight_decay, clip_norm=self.clip_norm, lr_groups=groups
+        )
+
+    def ema(self) -> ema_lib.EmaConfig:
+        return ema_lib.EmaConfig(power=self.ema_power, max_decay=self.ema_max_decay)
+
+    def lr_scale(self, count: jax.Array) -> jax.Array:
+        if self.schedule == "constant":
+            return optim.constant(count)
+        return optim.cosine_with_warmup(count, self.warmup, self.steps)
+
+
+class TrainState(NamedTuple):
+    """Everything a run needs to continue exactly: parameters, optimiser, EMA, RNG, counters."""
+
+    params: Any
+    opt: optim.OptState
+    ema: ema_lib.EmaState
+    key: jax.Array
+    step: jax.Array  # int32 [] optimiser steps attempted
+    skipped: jax.Array  # int32 [] updates skipped by the NaN/inf guard
+
+
+def init_state(policy: Policy, cfg: TrainConfig, key: jax.Array) -> TrainState:
+    """A fresh state from one key (parameters from `fold_in(key, 0)`, the step stream from 1)."""
+    params = policy.init(jax.random.fold_in(key, 0))
+    return TrainState(
+        params=params,
+        opt=optim.init(params),
+        ema=ema_lib.init(params),
+        key=jax.random.fold_in(key, 1),
+        step=jnp.zeros((), jnp.int32),
+        skipped=jnp.zeros((), jnp.int32),
+    )
+
+
+def _all_finite(tree) -> jax.Array:
+    leaves = jax.tree_util.tree_leaves(tree)
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
+
+
+def make_step(policy: Policy, cfg: TrainConfig, *, axis_name: str | None = None) -> Callable:
+    """(state, batch) -> (state, metrics): one guarded AdamW + EMA update.
+
+    With `axis_name` (inside shard_map over a 'data' axis) gradients and metrics are averaged over the
+    axis, so every replica applies the same update.
+    """
+    adamw, ema_cfg = cfg.adamw(), cfg.ema()
+    loss_and_grad = jax.value_and_grad(policy.loss_fn, has_aux=True)
+
+    def step(state: TrainState, batch: Mapping[str, Any]):
+        key, loss_key = jax.random.split(state.key)
+        (loss, metrics), grads = loss_and_grad(state.params, batch, loss_key)
+        if axis_name is not None:
+            grads = jax.lax.pmean(grads, axis_name)
+            loss, metrics = jax.lax.pmean((loss, metrics), axis_name)
+        finite = jnp.isfinite(loss) & _all_finite(grads)
+        new_params, new_opt, info = optim.update(grads, state.opt, state.params, adamw, cfg.lr_scale(state.opt.count))
+        new_ema = ema_lib.update(state.ema, new_params, ema_cfg)
+        keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(finite, a, b), new, old)
+        state = TrainState(
+            params=keep(new_params, state.params),
+            opt=keep(new_opt, state.opt),
+            ema=keep(new_ema, state.ema),
+            key=key,
+            step=state.step + 1,
+            skipped=state.skipped + (~finite).astype(jnp.int32),
+        )
+        metrics = dict(metrics, loss=loss, grad_norm=info["grad_norm"], lr=info["lr"], finite=finite.astype(jnp.float32))
+        return state, metrics
+
+    return step
+
+
+def make_iteration(policy: Policy, cfg: TrainConfig, sampler: Callable[[Any, jax.Array], Mapping[str, Any]]):
+    """(state, data) -> (state, metrics `[steps_per_iter]`): `steps_per_iter` steps in one `lax.scan`.
+
+    sampler(data, key) -> batch draws a batch on the device (e.g. `secd_jax.data.sample_batch`); `data`
+    is an argument (not a closure constant) so large datasets are not baked into the program.
+    """
+    step = make_step(policy, cfg)
+
+    def iteration(state: TrainState, data: Any):
+        def body(s, _):
+            batch_key = jax.random.fold_in(s.key, 0x5EED)
+            return step(s, sampler(data, batch_key))
+
+        return jax.lax.scan(body, state, None, length=cfg.steps_per_iter)
+
+    return iteration
+
+
+def summarize(metrics: Mapping[str, jax.Array], *, seed_axis: bool = False) -> dict[str, jax.Array]:
+    """Mean over the scanned step axis: axis 0 of `[T, ...]`, or axis 1 of per-seed `[S, T, ...]`."""
+    axis = 1 if seed_axis else 0
+    return {k: jnp.mean(v.astype(jnp.float32), axis=axis) for k, v in metrics.items()}
