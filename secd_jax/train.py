@@ -168,3 +168,49 @@ def summarize(metrics: Mapping[str, jax.Array], *, seed_axis: bool = False) -> d
     """Mean over the scanned step axis: axis 0 of `[T, ...]`, or axis 1 of per-seed `[S, T, ...]`."""
     axis = 1 if seed_axis else 0
     return {k: jnp.mean(v.astype(jnp.float32), axis=axis) for k, v in metrics.items()}
+
+
+# ------------------------------------------------------------------------------------------ host loop
+def init_states(policy: Policy, cfg: TrainConfig, root_key: jax.Array) -> TrainState:
+    """`cfg.seeds` states stacked on a leading seed axis; seed s uses fold_in(root_key, s)."""
+    keys = jax.vmap(lambda s: jax.random.fold_in(root_key, s))(jnp.arange(cfg.seeds))
+    return jax.jit(jax.vmap(lambda k: init_state(policy, cfg, k)))(keys)
+
+
+def make_seeded_iteration(policy: Policy, cfg: TrainConfig, sampler: Callable) -> Callable:
+    """jit(vmap(iteration)) over the seed axis; the data is shared; the input state buffer is donated."""
+    return jax.jit(jax.vmap(make_iteration(policy, cfg, sampler), in_axes=(0, None)), donate_argnums=(0,))
+
+
+def fit(
+    policy: Policy,
+    cfg: TrainConfig,
+    data: Any,
+    sampler: Callable,
+    state: TrainState,
+    *,
+    callback: Callable[[int, TrainState, dict], None] | None = None,
+    progress: bool = True,
+) -> TrainState:
+    """Run iterations until `cfg.steps` optimiser steps (continuing from `state.step`).
+
+    `state` carries a leading seed axis (see `init_states`). After every iteration `callback(iteration,
+    state, metrics)` is called on the host with the per-seed mean metrics of that iteration (one
+    device-to-host transfer per iteration); it does the logging, evaluation and checkpointing.
+    """
+    from tqdm import tqdm
+
+    iteration = make_seeded_iteration(policy, cfg, sampler)
+    done = int(jax.device_get(state.step)[0])
+    total_iters = -(-cfg.steps // cfg.steps_per_iter)
+    first = done // cfg.steps_per_iter
+    bar = tqdm(total=total_iters, initial=first, desc=f"train {policy.name}", unit="it", disable=not progress)
+    for it in range(first, total_iters):
+        state, metrics = iteration(state, data)
+        host = jax.device_get(summarize(metrics, seed_axis=True))
+        bar.update(1)
+        bar.set_postfix(loss=f"{float(host['loss'].mean()):.4f}", skipped=int(jax.device_get(state.skipped).sum()))
+        if callback is not None:
+            callback(it + 1, state, host)
+    bar.close()
+    return state

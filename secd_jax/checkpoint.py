@@ -1,0 +1,182 @@
+"""Checkpoints: EMA and raw parameters, optimiser state, step, RNG, normalisers and the full config.
+
+Layout of a run directory:
+    ckpt_00012000.npz    every leaf of the TrainState (and normalisers) under its "/"-joined tree path
+    ckpt_00012000.json   metadata: step, config, metrics, the leaf list (written before the .npz)
+    last.json            pointer to the newest complete checkpoint (replaced atomically)
+    best.npz / best.json the checkpoint with the best evaluation so far
+Every file is written to a temporary name in the same directory, flushed, fsync'ed and renamed, so a
+crash (even SIGKILL) at any point leaves the previous checkpoint and pointer intact. Only the newest
+`keep_last` step checkpoints are kept (plus best).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import shutil
+from typing import Any, Mapping
+
+import jax
+import numpy as np
+
+FORMAT = "secd-jax-checkpoint-v1"
+
+
+def _path_str(path) -> str:
+    parts = []
+    for entry in path:
+        for attr in ("key", "name", "idx"):
+            if hasattr(entry, attr):
+                parts.append(str(getattr(entry, attr)))
+                break
+        else:
+            parts.append(str(entry))
+    return "/".join(parts)
+
+
+def flatten(tree: Any) -> dict[str, np.ndarray]:
+    """{path: host array} for every leaf (typed PRNG keys are stored as their raw data)."""
+    out = {}
+    for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]:
+        arr = jax.random.key_data(leaf) if jax.dtypes.issubdtype(getattr(leaf, "dtype", np.float32), jax.dtypes.prng_key) else leaf
+        out[_path_str(path)] = np.asarray(arr)
+    return out
+
+
+def unflatten(template: Any, arrays: Mapping[str, np.ndarray], *, where: str = "checkpoint") -> Any:
+    """Rebuild `template`'s tree from `arrays`; every path must be present with the same shape/dtype."""
+    leaves_with_path, treedef = jax.tree_util.tree_flatten_with_path(template)
+    want = [_path_str(p) for p, _ in leaves_with_path]
+    missing = [k for k in want if k not in arrays]
+    extra = sorted(set(arrays) - set(want))
+    if missing or extra:
+        raise ValueError(
+            f"{where} does not match this model: missing {missing[:5]}{'...' if len(missing) > 5 else ''}, "
+            f"unexpected {extra[:5]}{'...' if len(extra) > 5 else ''}"
+        )
+    leaves = []
+    for (path, ref), name in zip(leaves_with_path, want):
+        arr = arrays[name]
+        ref_shape = np.shape(ref)
+        if tuple(arr.shape) != tuple(ref_shape):
+            raise ValueError(f"{where}: leaf {name!r} has shape {list(arr.shape)}, the model expects {list(ref_shape)}")
+        leaves.append(jax.numpy.asarray(arr, dtype=getattr(ref, "dtype", arr.dtype)))
+    return jax.tree_util.tree_unflatten(treedef, leaves)
+
+
+def _atomic_write_bytes(path: pathlib.Path, write) -> None:
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    with open(tmp, "wb") as fh:
+        write(fh)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+    dir_fd = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(dir_fd)
+    finally:
+        os.close(dir_fd)
+
+
+def _atomic_json(path: pathlib.Path, obj: Any) -> None:
+    _atomic_write_bytes(path, lambda fh: fh.write((json.dumps(obj, indent=1, default=_json_default) + "\n").encode()))
+
+
+def _json_default(x):
+    if isinstance(x, (np.generic,)):
+        return x.item()
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    raise TypeError(f"not JSON serialisable: {type(x).__name__}")
+
+
+def save(
+    run_dir: str | os.PathLike,
+    step: int,
+    tree: Any,
+    *,
+    config: Mapping[str, Any],
+    metrics: Mapping[str, Any] | None = None,
+    keep_last: int = 3,
+    is_best: bool = False,
+) -> pathlib.Path:
+    """Write checkpoint `step` of `tree` (TrainState + normalisers, any pytree) atomically."""
+    run = pathlib.Path(run_dir)
+    run.mkdir(parents=True, exist_ok=True)
+    arrays = flatten(tree)
+    name = f"ckpt_{int(step):08d}"
+    meta = {"format": FORMAT, "step": int(step), "config": config, "metrics": dict(metrics or {}), "leaves": sorted(arrays)}
+    _atomic_json(run / f"{name}.json", meta)
+    _atomic_write_bytes(run / f"{name}.npz", lambda fh: np.savez(fh, **arrays))
+    if is_best:
+        shutil.copyfile(run / f"{name}.npz", run / ".best.npz.tmp")
+        os.replace(run / ".best.npz.tmp", run / "best.npz")
+        _atomic_json(run / "best.json", dict(meta, source=name))
+    # The pointer moves last: until here the previous checkpoint stays the one `latest` returns.
+    _atomic_json(run / "last.json", {"checkpoint": name, "step": int(step)})
+    _prune(run, keep_last)
+    return run / f"{name}.npz"
+
+
+def _prune(run: pathlib.Path, keep_last: int) -> None:
+    ckpts = sorted(run.glob("ckpt_*.npz"))
+    for old in ckpts[: max(0, len(ckpts) - keep_last)]:
+        old.unlink(missing_ok=True)
+        old.with_suffix(".json").unlink(missing_ok=True)
+    for tmp in run.glob(".*.tmp-*"):
+        tmp.unlink(missing_ok=True)  # leftovers of a killed writer
+
+
+def latest(run_dir: str | os.PathLike) -> pathlib.Path | None:
+    """The newest complete checkpoint of a run directory, or None."""
+    run = pathlib.Path(run_dir)
+    pointer = run / "last.json"
+    if not pointer.exists():
+        return None
+    name = json.loads(pointer.read_text())["checkpoint"]
+    path = run / f"{name}.npz"
+    if not path.exists():
+        raise ValueError(f"{pointer} points at {path.name}, which is missing: the run directory was edited by hand")
+    return path
+
+
+def load(path: str | os.PathLike, template: Any | None = None) -> tuple[Any, dict]:
+    """(tree, metadata) from a checkpoint .npz; with `template` the tree is rebuilt into its structure."""
+    path = pathlib.Path(path)
+    meta_path = path.with_suffix(".json")
+    if not path.exists() or not meta_path.exists():
+        raise ValueError(f"no checkpoint at {path} (needs {path.name} and {meta_path.name})")
+    meta = json.loads(meta_path.read_text())
+    if meta.get("format") != FORMAT:
+        raise ValueError(f"{meta_path} is not a {FORMAT} file (format {meta.get('format')!r})")
+    try:
+        with np.load(path) as z:
+            arrays = {k: z[k] for k in z.files}
+    except Exception as exc:  # truncated / corrupt zip
+        raise ValueError(f"checkpoint {path} is unreadable ({exc}); use an earlier one") from exc
+    if template is None:
+        return arrays, meta
+    return unflatten(template, arrays, where=str(path)), meta
+
+
+def config_differences(saved: Mapping[str, Any], current: Mapping[str, Any], *, ignore: tuple[str, ...] = ()) -> list[str]:
+    """Dotted keys whose values differ between two nested config dicts (prefixes in `ignore` skipped)."""
+
+    def walk(a, b, prefix):
+        diffs = []
+        keys = set(a) | set(b) if isinstance(a, Mapping) and isinstance(b, Mapping) else None
+        if keys is None:
+            return [] if a == b else [prefix]
+        for k in sorted(keys):
+            key = f"{prefix}.{k}" if prefix else str(k)
+            if any(key == i or key.startswith(i + ".") for i in ignore):
+                continue
+            if k not in a or k not in b:
+                diffs.append(key)
+            else:
+                diffs.extend(walk(a[k], b[k], key))
+        return diffs
+
+    return walk(json.loads(json.dumps(saved, default=_json_default)), json.loads(json.dumps(current, default=_json_default)), "")

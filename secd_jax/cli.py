@@ -1,0 +1,119 @@
+"""`secd` command line: train, eval, demos, render.
+
+    secd train                                   # the quickstart preset (small CPU job, a few minutes)
+    secd train --preset cup_place --policy.variant=B --train.seeds=3 --run.out_dir=runs/b
+    secd train --run.out_dir=runs/x --run.resume=true          # continue where it stopped
+    secd eval --checkpoint runs/quickstart/best.npz --eval.num_episodes=1000 --eval.inference_delay=2
+    secd demos --task conveyor_cup --episodes 200 --out data/conveyor.hdf5
+    secd render --demos data/conveyor.hdf5 --episode 0 --out ep0.mp4
+Overrides are dotted config paths (see secd_jax.config); `--x=y` and `x=y` are both accepted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import sys
+
+
+def _split_overrides(items: list[str]) -> list[str]:
+    out = []
+    for item in items:
+        item = item[2:] if item.startswith("--") else item
+        if "=" not in item:
+            raise SystemExit(f"secd: override {item!r} must look like section.field=value")
+        out.append(item)
+    return out
+
+
+def cmd_train(argv: list[str]) -> int:
+    from secd_jax import config as config_lib, experiment
+
+    p = argparse.ArgumentParser(prog="secd train", description="Train and evaluate a policy (see secd_jax.experiment).")
+    p.add_argument("--preset", default="quickstart", help="quickstart (default), cup_place or conveyor_cup")
+    args, rest = p.parse_known_args(argv)
+    cfg = config_lib.apply_overrides(config_lib.preset(args.preset), _split_overrides(rest))
+    results = experiment.run(cfg)
+    _print_results(results, pathlib.Path(cfg.run.out_dir))
+    return 0
+
+
+def _print_results(results: dict, run_dir: pathlib.Path) -> None:
+    final = results["final_eval"]
+    print()
+    print(f"== {results['policy']} on {results['task']} ({results['nfe']} NFE, {results['parameters']:,} parameters, "
+          f"{results['train_seconds']:.0f} s of training on {results['device']})")
+    for s, (ev, rep) in enumerate(zip(final, results["per_seed"])):
+        lo, hi = ev["success_ci95"]
+        print(f"seed {s}: final success {ev['success_rate']:.3f} over {ev['episodes']} episodes "
+              f"(95% Wilson CI [{lo:.3f}, {hi:.3f}]); best {rep['best']:.3f}; mean of last evaluations "
+              f"{[v for k, v in rep.items() if k.startswith('final')][0]:.3f}")
+    media = results.get("media", {})
+    if media:
+        print(f"clock plot: {media['clock_plot']}")
+        for v in media.get("videos", []):
+            print(f"video: {v} (contact sheet {pathlib.Path(v).with_suffix('.png')})")
+        if "video_error" in media:
+            print(f"videos skipped: {media['video_error']}")
+    print(f"results: {run_dir / 'results.json'}; metrics: {run_dir / 'metrics.jsonl'}")
+
+
+def cmd_eval(argv: list[str]) -> int:
+    import jax
+
+    from secd_jax import checkpoint, config as config_lib, evaluate, experiment, train
+
+    p = argparse.ArgumentParser(prog="secd eval", description="Closed-loop evaluation of a checkpoint's EMA policy.")
+    p.add_argument("--checkpoint", required=True, help="ckpt_*.npz or best.npz of a run directory")
+    p.add_argument("--seed-index", type=int, default=0, help="which trained seed to evaluate")
+    p.add_argument("--json", help="write the summary here")
+    args, rest = p.parse_known_args(argv)
+    path = pathlib.Path(args.checkpoint)
+    _, meta = checkpoint.load(path)
+    cfg = config_lib.from_dict(meta["config"])
+    overrides = _split_overrides(rest)
+    bad = [o for o in overrides if not o.startswith("eval.")]
+    if bad:
+        raise SystemExit(f"secd eval: only eval.* settings can change for a trained checkpoint; got {bad}")
+    cfg = config_lib.apply_overrides(cfg, overrides)
+    env, policy, _, _, planner, _ = experiment.prepare(cfg, path.parent)
+    template = {"state": train.init_states(policy, cfg.train, jax.random.PRNGKey(0)), "normalizers": None}
+    arrays, _ = checkpoint.load(path)
+    state = checkpoint.unflatten({"state": template["state"]}, {k: v for k, v in arrays.items() if k.startswith("state/")},
+                                 where=str(path))["state"]
+    if not 0 <= args.seed_index < cfg.train.seeds:
+        raise SystemExit(f"secd eval: --seed-index must lie in [0, {cfg.train.seeds - 1}]")
+    params = jax.tree.map(lambda x: x[args.seed_index], state.ema.params)
+    rollout = evaluate.make_rollout(env, planner, cfg.eval)
+    summary = evaluate.summarize(rollout(params, evaluate.episode_keys(cfg.eval)))
+    summary["checkpoint"] = str(path)
+    summary["step"] = meta["step"]
+    print(json.dumps(summary, indent=1))
+    if args.json:
+        pathlib.Path(args.json).write_text(json.dumps(summary, indent=1) + "\n")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    commands = {"train": cmd_train, "eval": cmd_eval, "demos": None, "render": None}
+    if not argv or argv[0] in ("-h", "--help") or argv[0] not in commands:
+        print(__doc__)
+        return 0 if argv and argv[0] in ("-h", "--help") else 2
+    name, rest = argv[0], argv[1:]
+    if name == "demos":
+        from envs import demos
+
+        return demos.main(rest)
+    if name == "render":
+        os.environ.setdefault("MUJOCO_GL", "egl")
+        from envs import render
+
+        return render.main(rest)
+    return commands[name](rest)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

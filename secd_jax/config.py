@@ -1,0 +1,228 @@
+"""Experiment configuration: frozen dataclasses, task presets and dotted command-line overrides.
+
+    cfg = preset("cup_place")
+    cfg = apply_overrides(cfg, ["policy.variant=B", "train.seeds=3", "policy.network.down_dims=[64,128]"])
+    to_dict(cfg) -> nested plain dict (saved beside every checkpoint and results file)
+
+Values are parsed as Python/JSON literals ([64, 128], 1e-4, true/True, null/None) and coerced to the
+field's current type; unknown keys raise ValueError listing the valid ones.
+"""
+
+from __future__ import annotations
+
+import ast
+import dataclasses
+import json
+from typing import Any, Mapping, Sequence
+
+from secd_jax import _validate as V
+from secd_jax.evaluate import EvalConfig
+from secd_jax.policies.base import NetworkConfig
+from secd_jax.policies.secd import SECDConfig
+from secd_jax.train import TrainConfig
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskConfig:
+    """name: registered env; env: env config overrides as (field, value) pairs; demos: HDF5 path
+    (None = generate `num_demos` expert demonstrations into the run directory); obs_keys: obs fields the
+    policy sees (None = every field of the env's observation, in its order)."""
+
+    name: str = "cup_place"
+    env: tuple[tuple[str, Any], ...] = ()
+    demos: str | None = None
+    num_demos: int = 100
+    demo_seed: int = 0
+    obs_keys: tuple[str, ...] | None = None
+
+    def __post_init__(self):
+        if isinstance(self.env, Mapping):
+            object.__setattr__(self, "env", tuple(sorted(self.env.items())))
+        object.__setattr__(self, "env", tuple(tuple(p) for p in self.env))
+        V.check_int("task.num_demos", self.num_demos, min_value=1)
+        if self.obs_keys is not None:
+            object.__setattr__(self, "obs_keys", tuple(self.obs_keys))
+
+
+@dataclasses.dataclass(frozen=True)
+class RunConfig:
+    """out_dir: run directory; eval_every / checkpoint_every / log_every in host iterations
+    (each = train.steps_per_iter optimiser steps); keep_last checkpoints; seed: root key;
+    videos: episodes rendered at the end (0 = none); resume: continue from out_dir's last checkpoint."""
+
+    out_dir: str = "runs/quickstart"
+    seed: int = 0
+    log_every: int = 1
+    eval_every: int = 10
+    checkpoint_every: int = 10
+    keep_last: int = 3
+    videos: int = 2
+    resume: bool = False
+    progress: bool = True
+
+    def __post_init__(self):
+        for name in ("log_every", "eval_every", "checkpoint_every", "keep_last"):
+            V.check_int(f"run.{name}", getattr(self, name), min_value=1)
+        V.check_int("run.videos", self.videos, min_value=0)
+        V.check_int("run.seed", self.seed, min_value=0)
+
+
+@dataclasses.dataclass(frozen=True)
+class ExperimentConfig:
+    task: TaskConfig = TaskConfig()
+    policy_name: str = "secd"
+    policy: Any = SECDConfig()
+    train: TrainConfig = TrainConfig()
+    eval: EvalConfig = EvalConfig()
+    run: RunConfig = RunConfig()
+
+
+# Sections whose change makes a checkpoint unusable for --resume (eval/run settings may change).
+STATE_SECTIONS = ("task", "policy_name", "policy", "train")
+
+
+def preset(name: str) -> ExperimentConfig:
+    """Task presets. 'quickstart' is the README's small CPU job; the task names give paper-size runs."""
+    small_net = NetworkConfig(down_dims=(64, 128), embed_dim=64, n_groups=8)
+    if name == "quickstart":
+        return ExperimentConfig(
+            task=TaskConfig(name="cup_place", num_demos=64),
+            policy=SECDConfig(variant="D", num_candidates=8, network=small_net),
+            train=TrainConfig(steps=3000, batch_size=64, steps_per_iter=100, lr=1e-3, warmup=100),
+            eval=EvalConfig(num_episodes=64),
+            run=RunConfig(out_dir="runs/quickstart", eval_every=10, checkpoint_every=10, videos=2),
+        )
+    if name == "cup_place":
+        return ExperimentConfig(
+            task=TaskConfig(name="cup_place", num_demos=200),
+            train=TrainConfig(steps=100_000, batch_size=100, steps_per_iter=500),
+            eval=EvalConfig(num_episodes=100),
+            run=RunConfig(out_dir="runs/cup_place", eval_every=20, checkpoint_every=20),
+        )
+    if name == "conveyor_cup":
+        return ExperimentConfig(
+            task=TaskConfig(name="conveyor_cup", num_demos=200),
+            train=TrainConfig(steps=100_000, batch_size=100, steps_per_iter=500),
+            eval=EvalConfig(num_episodes=100),
+            run=RunConfig(out_dir="runs/conveyor_cup", eval_every=20, checkpoint_every=20),
+        )
+    raise ValueError(f"unknown preset {name!r}; presets: quickstart, cup_place, conveyor_cup")
+
+
+def to_dict(cfg: Any) -> Any:
+    """A nested plain-data view of a config (dataclasses -> dicts, tuples -> lists)."""
+    if dataclasses.is_dataclass(cfg):
+        out = {f.name: to_dict(getattr(cfg, f.name)) for f in dataclasses.fields(cfg)}
+        out["__class__"] = type(cfg).__name__
+        return out
+    if isinstance(cfg, (tuple, list)):
+        return [to_dict(x) for x in cfg]
+    if isinstance(cfg, Mapping):
+        return {str(k): to_dict(v) for k, v in cfg.items()}
+    return cfg
+
+
+def _parse_value(text: str) -> Any:
+    lowered = text.strip()
+    for literal in (lowered, lowered.replace("true", "True").replace("false", "False").replace("null", "None")):
+        try:
+            return ast.literal_eval(literal)
+        except (ValueError, SyntaxError):
+            continue
+    try:
+        return json.loads(lowered)
+    except json.JSONDecodeError:
+        return text
+
+
+def _coerce(name: str, current: Any, value: Any) -> Any:
+    if current is None or value is None:
+        return tuple(value) if isinstance(value, list) else value
+    if isinstance(current, bool):
+        if isinstance(value, bool):
+            return value
+        raise ValueError(f"{name} must be true or false; got {value!r}")
+    if isinstance(current, int) and not isinstance(current, bool):
+        if isinstance(value, float) and value.is_integer():
+            value = int(value)
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+        raise ValueError(f"{name} must be an integer; got {value!r}")
+    if isinstance(current, float):
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+        raise ValueError(f"{name} must be a number; got {value!r}")
+    if isinstance(current, tuple):
+        if isinstance(value, (list, tuple)):
+            return tuple(tuple(v) if isinstance(v, list) else v for v in value)
+        raise ValueError(f"{name} must be a list like [1, 2]; got {value!r}")
+    if isinstance(current, str):
+        return str(value)
+    return value
+
+
+def replace_path(cfg: Any, path: Sequence[str], value: Any, full: str) -> Any:
+    if not dataclasses.is_dataclass(cfg):
+        raise ValueError(f"cannot set {full!r}: {'.'.join(path)} is below a plain value")
+    head, rest = path[0], path[1:]
+    names = [f.name for f in dataclasses.fields(cfg)]
+    if head not in names:
+        raise ValueError(f"unknown config key {full!r}; {type(cfg).__name__} has: {', '.join(names)}")
+    current = getattr(cfg, head)
+    new = replace_path(current, rest, value, full) if rest else _coerce(full, current, value)
+    return dataclasses.replace(cfg, **{head: new})
+
+
+def apply_overrides(cfg: ExperimentConfig, overrides: Sequence[str]) -> ExperimentConfig:
+    """Apply 'a.b.c=value' strings in order. `policy_name=X` first swaps in X's default config."""
+    items = []
+    for item in overrides:
+        if "=" not in item:
+            raise ValueError(f"override {item!r} must look like section.field=value")
+        key, text = item.split("=", 1)
+        items.append((key.strip().lstrip("-"), text))
+    for key, text in items:
+        if key == "policy_name":
+            from secd_jax.policies import registry
+
+            cfg = dataclasses.replace(cfg, policy_name=text, policy=registry.default_config(text, like=cfg.policy))
+    for key, text in items:
+        if key == "policy_name":
+            continue
+        if key.startswith("task.env."):
+            field = key[len("task.env."):]
+            env = dict(cfg.task.env)
+            env[field] = _parse_value(text)
+            cfg = dataclasses.replace(cfg, task=dataclasses.replace(cfg.task, env=tuple(sorted(env.items()))))
+            continue
+        cfg = replace_path(cfg, key.split("."), _parse_value(text), key)
+    return cfg
+
+
+def _config_classes() -> dict[str, type]:
+    classes = {c.__name__: c for c in (ExperimentConfig, TaskConfig, RunConfig, TrainConfig, EvalConfig, SECDConfig, NetworkConfig)}
+    try:
+        from secd_jax.policies import registry
+
+        classes.update({c.__name__: c for c in registry.config_classes()})
+    except (ImportError, AttributeError):
+        pass
+    return classes
+
+
+def from_dict(d: Any) -> Any:
+    """Inverse of `to_dict` (lists become tuples inside dataclasses)."""
+    if isinstance(d, Mapping) and "__class__" in d:
+        classes = _config_classes()
+        name = d["__class__"]
+        if name not in classes:
+            raise ValueError(f"unknown config class {name!r} in a saved config")
+        cls = classes[name]
+        fields = {f.name for f in dataclasses.fields(cls)}
+        kwargs = {k: from_dict(v) for k, v in d.items() if k in fields}
+        return cls(**kwargs)
+    if isinstance(d, list):
+        return tuple(from_dict(x) for x in d)
+    if isinstance(d, Mapping):
+        return {k: from_dict(v) for k, v in d.items()}
+    return d

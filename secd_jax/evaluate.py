@@ -1,0 +1,210 @@
+"""One closed-loop evaluator: policy and environment in one `jit(vmap(scan))`.
+
+Per episode (all episodes batched with vmap, one compiled program):
+    state = env.reset(key); the observation history is the first frame repeated
+    repeat ceil(T / n_execute) times:                    # outer scan: exactly ONE planner call
+        chunk, phi = planner(params, history, state, key)
+        execute chunk[start + d : start + d + n_execute]  # inner scan: n_execute env steps
+An episode ends on success or at the time limit T (its state is frozen from then on). `start` is the
+plan index of the newest observation (n_obs_steps - 1, Diffusion Policy's convention).
+
+Inference delay d (control steps, optional): the chunk executed from step t was computed from the
+observation history that ended at step t - d, so its first d commands are already in the past and are
+skipped. This models a policy whose computation takes d control periods; it needs
+start + d + n_execute <= H.
+
+A planner is `planner(params, history [n_obs, Do] raw obs, env_state, key) -> (chunk [H, Da] raw
+actions, phi [H])`; `policy_planner` wraps a trained policy with its normalisers, `expert_planner` a
+scripted expert (n_execute = 1, for checking the evaluator against the expert's own success rate).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, Callable, Mapping
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from secd_jax import _validate as V
+from secd_jax import normalizer
+from secd_jax.policies.base import Policy
+
+EPISODE_INFO_KEYS = ("active", "delivered", "failed", "is_pair")
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalConfig:
+    """num_episodes: parallel episodes; n_execute: commands executed per chunk (8);
+    inference_delay: d control steps (0); episode_length: None = the env's; seed: episode seeds are
+    fold_in(PRNGKey(seed), i), so episode i is the same in every evaluation (fixed test seeds)."""
+
+    num_episodes: int = 100
+    n_execute: int = 8
+    inference_delay: int = 0
+    episode_length: int | None = None
+    seed: int = 100_000
+
+    def __post_init__(self):
+        V.check_int("EvalConfig.num_episodes", self.num_episodes, min_value=1)
+        V.check_int("EvalConfig.n_execute", self.n_execute, min_value=1)
+        V.check_int("EvalConfig.inference_delay", self.inference_delay, min_value=0)
+        if self.episode_length is not None:
+            V.check_int("EvalConfig.episode_length", self.episode_length, min_value=1)
+        V.check_int("EvalConfig.seed", self.seed, min_value=0)
+
+
+Planner = Callable[[Any, jax.Array, Any, jax.Array], tuple[jax.Array, jax.Array]]
+
+
+def policy_planner(policy: Policy, obs_norm: Mapping, action_norm: Mapping) -> Planner:
+    """A trained policy as a planner: normalise the history, ONE sample, unnormalise the chunk."""
+
+    def plan(params, history, _state, key):
+        obs = normalizer.normalize(obs_norm, history)[None]
+        actions, phi = policy.sample_fn(params, obs, key, return_clock=True)
+        return normalizer.unnormalize(action_norm, actions[0]), phi[0]
+
+    plan.horizon = policy.horizon
+    plan.n_obs_steps = policy.n_obs_steps
+    return plan
+
+
+def expert_planner(expert: Callable[[Any, jax.Array], jax.Array], n_obs_steps: int = 2) -> Planner:
+    """A closed-loop scripted expert `expert(state, key) -> action` as a one-step planner."""
+
+    def plan(_params, _history, state, key):
+        return expert(state, key)[None], jnp.zeros((1,), jnp.float32)
+
+    plan.horizon = 1
+    plan.n_obs_steps = n_obs_steps
+    return plan
+
+
+def make_rollout(env, planner: Planner, cfg: EvalConfig, *, record_qpos: bool = False) -> Callable:
+    """rollout(params, keys [E, 2]) -> per-episode results (jitted, vmapped over episodes).
+
+    Results: success [E] bool, length [E] int32 (control steps until done), policy_calls [E] int32,
+    phi [E, n_chunks, H], and the env's per-episode flags of EPISODE_INFO_KEYS that it has
+    (conveyor: active / delivered / failed [E, N], is_pair [E]); with record_qpos, states [E, T, S]
+    (qpos, qvel, mocap_pos after each step: what `envs.render.render_states` replays).
+    """
+    horizon, n_obs = planner.horizon, planner.n_obs_steps
+    start = n_obs - 1 if horizon > 1 else 0
+    n_exec, delay = cfg.n_execute, cfg.inference_delay
+    if start + delay + n_exec > horizon:
+        raise ValueError(
+            f"plan index {start} + inference_delay {delay} + n_execute {n_exec} must be <= the chunk horizon {horizon}"
+        )
+    length = cfg.episode_length or env.config.episode_length
+    n_chunks = math.ceil(length / n_exec)
+    n_hist = n_obs + delay
+
+    def episode(params, key):
+        k_reset, k_run = jax.random.split(key)
+        state = env.reset(k_reset)
+        hist = jnp.broadcast_to(state.obs, (n_hist,) + state.obs.shape)
+        steps = jnp.zeros((), jnp.int32)
+
+        def chunk_body(carry, k):
+            state, hist, steps, calls = carry
+            live = ~state.done & (steps < length)
+            chunk, phi = planner(params, hist[:n_obs], state, k)
+            actions = jax.lax.dynamic_slice_in_dim(chunk, start + delay, n_exec, axis=0)
+
+            def step_body(c, action):
+                state, hist, steps = c
+                active = ~state.done & (steps < length)
+                nxt = env.step(state, action)
+                state = jax.tree.map(lambda a, b: jnp.where(active, a, b), nxt, state)
+                hist = jnp.where(active, jnp.concatenate([hist[1:], nxt.obs[None]], 0), hist)
+                out = None
+                if record_qpos:  # the renderer's state layout: qpos, qvel, mocap_pos
+                    out = jnp.concatenate([state.data.qpos, state.data.qvel, env.mocap_pos(state).reshape(-1)])
+                return (state, hist, steps + active.astype(jnp.int32)), out
+
+            (state, hist, steps), qpos = jax.lax.scan(step_body, (state, hist, steps), actions)
+            return (state, hist, steps, calls + live.astype(jnp.int32)), (phi, qpos)
+
+        carry = (state, hist, steps, jnp.zeros((), jnp.int32))
+        (state, _, steps, calls), (phi, qpos) = jax.lax.scan(chunk_body, carry, jax.random.split(k_run, n_chunks))
+        out = {"success": state.info["success"], "length": steps, "policy_calls": calls, "phi": phi}
+        out.update({k: state.info[k] for k in EPISODE_INFO_KEYS if k in state.info})
+        if record_qpos:
+            out["states"] = qpos.reshape((n_chunks * n_exec,) + qpos.shape[2:])[:length]
+        return out
+
+    return jax.jit(jax.vmap(episode, in_axes=(None, 0)))
+
+
+def episode_keys(cfg: EvalConfig, count: int | None = None) -> jax.Array:
+    base = jax.random.PRNGKey(cfg.seed)
+    return jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(count or cfg.num_episodes))
+
+
+def wilson_interval(successes: int, trials: int, z: float = 1.959963984540054) -> tuple[float, float]:
+    """Two-sided Wilson score interval (95% by default) for a binomial proportion."""
+    if trials <= 0:
+        raise ValueError(f"trials must be >= 1; got {trials}")
+    if not 0 <= successes <= trials:
+        raise ValueError(f"successes must lie in [0, trials={trials}]; got {successes}")
+    p = successes / trials
+    denom = 1 + z * z / trials
+    centre = (p + z * z / (2 * trials)) / denom
+    half = z * math.sqrt(p * (1 - p) / trials + z * z / (4 * trials * trials)) / denom
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def summarize(results: Mapping[str, Any]) -> dict[str, Any]:
+    """Host-side metrics of one evaluation: success with its Wilson interval, lengths, per-cup rates."""
+    r = {k: np.asarray(v) for k, v in results.items()}
+    n = int(r["success"].shape[0])
+    k = int(r["success"].sum())
+    lo, hi = wilson_interval(k, n)
+    out = {
+        "episodes": n,
+        "successes": k,
+        "success_rate": k / n,
+        "success_ci95": [lo, hi],
+        "mean_length": float(r["length"].mean()),
+        "mean_length_success": float(r["length"][r["success"]].mean()) if k else None,
+        "policy_calls_mean": float(r["policy_calls"].mean()),
+    }
+    if "delivered" in r and "active" in r:
+        active, delivered = r["active"], r["delivered"]
+        out["cups_delivered_rate"] = float(delivered[active].mean())
+        if "is_pair" in r:
+            pair = r["is_pair"].astype(bool)
+            for name, mask in (("single", ~pair), ("pair", pair)):
+                m = int(mask.sum())
+                if m:
+                    s = int(r["success"][mask].sum())
+                    out[f"{name}_episodes"] = m
+                    out[f"{name}_success_rate"] = s / m
+                    out[f"{name}_success_ci95"] = list(wilson_interval(s, m))
+                    out[f"{name}_cups_delivered_rate"] = float(delivered[mask][active[mask]].mean())
+            if pair.any():
+                # second cup of a pair separately: the harder, closely spaced one
+                out["pair_second_cup_delivered_rate"] = float(delivered[pair][:, 1].mean())
+    return out
+
+
+def training_report(history: list[dict[str, Any]], last_k: int = 5) -> dict[str, Any]:
+    """Best and mean-of-last-k success over the evaluation points of one run (SECD reports k = 5)."""
+    if not history:
+        raise ValueError("training_report needs at least one evaluation")
+    rates = [h["success_rate"] for h in history]
+    tail = rates[-last_k:]
+    return {"best": max(rates), f"final{len(tail)}_mean": float(np.mean(tail)), "evaluations": len(rates)}
+
+
+def seeds_report(reports: list[dict[str, Any]]) -> dict[str, Any]:
+    """Mean and std across seeds of each per-seed statistic (the spread the paper does not report)."""
+    keys = [k for k in reports[0] if k != "evaluations"]
+    out = {}
+    for k in keys:
+        vals = np.array([r[k] for r in reports], float)
+        out[k] = {"mean": float(vals.mean()), "std": float(vals.std(ddof=1)) if len(vals) > 1 else 0.0, "per_seed": vals.tolist()}
+    return out
