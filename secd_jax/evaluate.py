@@ -83,11 +83,13 @@ def expert_planner(expert: Callable[[Any, jax.Array], jax.Array], n_obs_steps: i
     return plan
 
 
-def make_rollout(env, planner: Planner, cfg: EvalConfig, *, record_qpos: bool = False) -> Callable:
+def make_rollout(
+    env, planner: Planner, cfg: EvalConfig, *, record_qpos: bool = False, info_keys: tuple[str, ...] = EPISODE_INFO_KEYS
+) -> Callable:
     """rollout(params, keys [E, 2]) -> per-episode results (jitted, vmapped over episodes).
 
     Results: success [E] bool, length [E] int32 (control steps until done), policy_calls [E] int32,
-    phi [E, n_chunks, H], and the env's per-episode flags of EPISODE_INFO_KEYS that it has
+    phi [E, n_chunks, H], and the env's final `info` entries named in info_keys that it has
     (conveyor: active / delivered / failed [E, N], is_pair [E]); with record_qpos, states [E, T, S]
     (qpos, qvel, mocap_pos after each step: what `envs.render.render_states` replays).
     """
@@ -131,7 +133,7 @@ def make_rollout(env, planner: Planner, cfg: EvalConfig, *, record_qpos: bool = 
         carry = (state, hist, steps, jnp.zeros((), jnp.int32))
         (state, _, steps, calls), (phi, qpos) = jax.lax.scan(chunk_body, carry, jax.random.split(k_run, n_chunks))
         out = {"success": state.info["success"], "length": steps, "policy_calls": calls, "phi": phi}
-        out.update({k: state.info[k] for k in EPISODE_INFO_KEYS if k in state.info})
+        out.update({k: state.info[k] for k in info_keys if k in state.info})
         if record_qpos:
             out["states"] = qpos.reshape((n_chunks * n_exec,) + qpos.shape[2:])[:length]
         return out

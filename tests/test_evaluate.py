@@ -1,0 +1,156 @@
+"""Closed-loop evaluator: cadence, delay semantics, termination, Wilson intervals, expert parity."""
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from secd_jax import evaluate
+from envs.base import State
+
+
+@dataclasses.dataclass(frozen=True)
+class _Cfg:
+    episode_length: int = 40
+
+
+class CounterEnv:
+    """A 1-D integrator: obs = [position, step]; success once position >= goal (info flags like the envs)."""
+
+    config = _Cfg()
+    action_size = 1
+
+    def __init__(self, goal=5.0):
+        self.goal = goal
+
+    def reset(self, key):
+        x = jax.random.uniform(key, (), minval=0.0, maxval=1.0)
+        info = {"step": jnp.zeros((), jnp.int32), "success": jnp.array(False)}
+        return State(data=None, obs=jnp.stack([x, 0.0]), reward=jnp.zeros(()), done=jnp.array(False), metrics={}, info=info)
+
+    def step(self, state, action):
+        x = state.obs[0] + action[0]
+        step = state.info["step"] + 1
+        success = state.info["success"] | (x >= self.goal)
+        info = {"step": step, "success": success}
+        done = success | (step >= self.config.episode_length)
+        return State(data=None, obs=jnp.stack([x, step.astype(jnp.float32)]), reward=success.astype(jnp.float32),
+                     done=done, metrics={}, info=info)
+
+    def mocap_pos(self, state):
+        return jnp.zeros((0, 3))
+
+
+def _chunk_planner(speed):
+    """Plans a chunk whose command h encodes the newest observed step (to check timing) and moves `speed`."""
+
+    def plan(params, history, state, key):
+        newest_step = history[-1, 1]
+        chunk = jnp.stack([jnp.full(16, speed), newest_step + jnp.arange(16.0)], axis=-1)[:, :1] * 1.0
+        return chunk, jnp.linspace(0, 1, 16)
+
+    plan.horizon, plan.n_obs_steps = 16, 2
+    return plan
+
+
+def test_exactly_one_plan_per_eight_steps_and_time_limit():
+    env = CounterEnv(goal=1e9)  # never succeeds: runs to the time limit
+    rollout = evaluate.make_rollout(env, _chunk_planner(0.01), evaluate.EvalConfig(num_episodes=3))
+    res = jax.device_get(rollout(None, evaluate.episode_keys(evaluate.EvalConfig(num_episodes=3))))
+    np.testing.assert_array_equal(res["length"], 40)
+    np.testing.assert_array_equal(res["policy_calls"], 5)  # 40 steps / 8
+    assert res["phi"].shape == (3, 5, 16)
+    assert not res["success"].any()
+
+
+def test_episode_ends_on_success_and_freezes():
+    env = CounterEnv(goal=3.0)
+    cfg = evaluate.EvalConfig(num_episodes=4)
+    res = jax.device_get(evaluate.make_rollout(env, _chunk_planner(0.25), cfg)(None, evaluate.episode_keys(cfg)))
+    assert res["success"].all()
+    # x0 in [0, 1), +0.25 per step: success after ceil((3 - x0) / 0.25) steps, at most 12
+    assert (res["length"] <= 12).all() and (res["length"] >= 8).all()
+    np.testing.assert_array_equal(res["policy_calls"], np.ceil(res["length"] / 8))
+
+
+def _timing_planner():
+    """Chunk commands are 'now + index' in steps, so each executed command reveals its plan's timing."""
+
+    def plan(params, history, state, key):
+        newest = history[-1, 1]  # step index of the newest observation in the history the planner saw
+        return (newest + jnp.arange(16.0))[:, None], jnp.zeros(16)
+
+    plan.horizon, plan.n_obs_steps = 16, 2
+    return plan
+
+
+class RecorderEnv(CounterEnv):
+    """obs[0] accumulates nothing; info['err'] accumulates |command - (current step + 1)| for the timing test."""
+
+    def reset(self, key):
+        s = super().reset(key)
+        s.info["err"] = jnp.zeros(())
+        return s
+
+    def step(self, state, action):
+        step = state.info["step"]
+        nxt = super().step(state, jnp.zeros(1))
+        nxt.info["err"] = state.info["err"] + jnp.abs(action[0] - (step + 1.0))
+        return nxt
+
+
+@pytest.mark.parametrize("delay", [0, 3])
+def test_inference_delay_executes_the_commands_meant_for_now(delay):
+    # With the plan index start = 1 (newest obs) and delay d, the command executed at step t must be the
+    # one planned for step t + 1 - 1 = t relative to an observation taken d steps earlier.
+    env = RecorderEnv(goal=1e9)
+    cfg = evaluate.EvalConfig(num_episodes=2, inference_delay=delay)
+    rollout = evaluate.make_rollout(env, _timing_planner(), cfg, info_keys=("err",))
+    final = jax.device_get(rollout(None, evaluate.episode_keys(cfg)))
+    assert final["policy_calls"].tolist() == [5, 5]
+    # executed at step t: planned from the obs of step t - d, plan index 1 + d (+ j within the chunk), so it
+    # equals t + 1 exactly; only the first chunk (history = repeated first frame) is off by d per step.
+    np.testing.assert_allclose(final["err"], 8 * delay)
+
+
+def test_delay_too_long_is_rejected():
+    with pytest.raises(ValueError, match="inference_delay"):
+        evaluate.make_rollout(CounterEnv(), _chunk_planner(0.1), evaluate.EvalConfig(inference_delay=8))
+
+
+@pytest.mark.parametrize(
+    "k, n, lo, hi",
+    [(0, 10, 0.0, 0.27753), (5, 10, 0.23659, 0.76341), (10, 10, 0.72247, 1.0), (81, 100, 0.72220, 0.87485)],
+)
+def test_wilson_interval_known_values(k, n, lo, hi):
+    got = evaluate.wilson_interval(k, n)
+    np.testing.assert_allclose(got, (lo, hi), atol=1e-4)
+
+
+def test_wilson_bad_input():
+    with pytest.raises(ValueError):
+        evaluate.wilson_interval(3, 0)
+    with pytest.raises(ValueError):
+        evaluate.wilson_interval(11, 10)
+
+
+def test_summaries_and_reports():
+    res = {
+        "success": np.array([1, 0, 1, 1], bool),
+        "length": np.array([10, 40, 12, 20]),
+        "policy_calls": np.array([2, 5, 2, 3]),
+        "active": np.array([[1, 0], [1, 1], [1, 1], [1, 0]], bool),
+        "delivered": np.array([[1, 0], [1, 0], [1, 1], [1, 0]], bool),
+        "is_pair": np.array([0, 1, 1, 0], bool),
+    }
+    s = evaluate.summarize(res)
+    assert s["success_rate"] == 0.75 and s["pair_success_rate"] == 0.5 and s["single_success_rate"] == 1.0
+    assert s["pair_second_cup_delivered_rate"] == 0.5
+    assert s["cups_delivered_rate"] == 5 / 6
+    rep = evaluate.training_report([{"success_rate": r} for r in (0.1, 0.5, 0.4, 0.6, 0.7, 0.2, 0.3)])
+    assert rep["best"] == 0.7 and math.isclose(rep["final5_mean"], (0.4 + 0.6 + 0.7 + 0.2 + 0.3) / 5)
+    across = evaluate.seeds_report([{"best": 0.5, "final5_mean": 0.4}, {"best": 0.7, "final5_mean": 0.6}])
+    assert math.isclose(across["best"]["mean"], 0.6) and across["best"]["std"] > 0
