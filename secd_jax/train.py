@@ -33,7 +33,8 @@ class TrainConfig:
     batch_size: observations per step (each gets K candidates inside the SECD loss).
     steps_per_iter: steps fused into one compiled `lax.scan` between host interactions.
     lr, betas, weight_decay, clip_norm: AdamW (PyTorch semantics); encoder_lr: lr of the 'encoder'
-      subtree (None = lr; the paper's image runs use 1e-5).
+      subtree (None = lr; the paper's image runs use 1e-5); lr_groups: more {path prefix: lr} groups
+      (e.g. OneDP's {'generator': 1e-6} next to lr 2e-5 for its score network), stored as sorted pairs.
     warmup: linear warm-up steps W; schedule: 'cosine' (with warm-up) or 'constant'.
     ema_power, ema_max_decay: DP's EMA; the EMA parameters are evaluated and checkpointed.
     max_offset: temporal-offset augmentation (0 = off; the paper's robot runs use 4).
@@ -45,6 +46,7 @@ class TrainConfig:
     steps_per_iter: int = 100
     lr: float = 1e-4
     encoder_lr: float | None = None
+    lr_groups: Any = ()
     betas: tuple[float, float] = (0.95, 0.999)
     weight_decay: float = 1e-6
     clip_norm: float | None = None
@@ -65,12 +67,16 @@ class TrainConfig:
         if self.schedule not in SCHEDULES:
             raise ValueError(f"TrainConfig.schedule must be one of {SCHEDULES}; got {self.schedule!r}")
         object.__setattr__(self, "betas", tuple(self.betas))
+        groups = self.lr_groups.items() if isinstance(self.lr_groups, Mapping) else self.lr_groups
+        object.__setattr__(self, "lr_groups", tuple(sorted((str(k), float(v)) for k, v in groups)))
         # Build once so bad optimiser / EMA values fail here, naming TrainConfig's fields.
         self.adamw()
         self.ema()
 
     def adamw(self) -> optim.AdamWConfig:
-        groups = {} if self.encoder_lr is None else {"encoder": self.encoder_lr}
+        groups = dict(self.lr_groups)
+        if self.encoder_lr is not None:
+            groups["encoder"] = self.encoder_lr
         return optim.AdamWConfig(
             lr=self.lr, betas=self.betas, weight_decay=self.weight_decay, clip_norm=self.clip_norm, lr_groups=groups
         )
@@ -191,18 +197,20 @@ def fit(
     *,
     callback: Callable[[int, TrainState, dict], None] | None = None,
     progress: bool = True,
+    until: int | None = None,
 ) -> TrainState:
     """Run iterations until `cfg.steps` optimiser steps (continuing from `state.step`).
 
     `state` carries a leading seed axis (see `init_states`). After every iteration `callback(iteration,
     state, metrics)` is called on the host with the per-seed mean metrics of that iteration (one
     device-to-host transfer per iteration); it does the logging, evaluation and checkpointing.
+    `until` stops after that many optimiser steps in total (the schedule still spans `cfg.steps`).
     """
     from tqdm import tqdm
 
     iteration = make_seeded_iteration(policy, cfg, sampler)
     done = int(jax.device_get(state.step)[0])
-    total_iters = -(-cfg.steps // cfg.steps_per_iter)
+    total_iters = -(-(cfg.steps if until is None else min(until, cfg.steps)) // cfg.steps_per_iter)
     first = done // cfg.steps_per_iter
     bar = tqdm(total=total_iters, initial=first, desc=f"train {policy.name}", unit="it", disable=not progress)
     for it in range(first, total_iters):
