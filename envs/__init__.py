@@ -14,7 +14,8 @@ from __future__ import annotations
 import dataclasses
 import functools
 
-from envs.base import ACTION_SIZE, Env, State, auto_reset_step, batch_reset, batch_step, rollout_fn
+from envs.base import (ACTION_SIZE, Env, State, auto_reset_step, batch_reset, batch_step, jit_reset, jit_step,
+                        rollout_fn)
 
 _REGISTRY = {
     "conveyor_cup": ("envs.conveyor_cup", "ConveyorCup"),
@@ -71,6 +72,8 @@ __all__ = [
     "auto_reset_step",
     "batch_reset",
     "batch_step",
+    "jit_reset",
+    "jit_step",
     "default_config",
     "make",
     "make_config",

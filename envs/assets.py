@@ -18,12 +18,19 @@ from __future__ import annotations
 CUP_RADIUS = 0.035
 CUP_HALF_HEIGHT = 0.05
 CUP_MASS = 0.1
+BASE_HALF = CUP_RADIUS / 2**0.5  # the floor-contact box's corners lie on the cup's bottom rim
 
 # Gripper geometry in the hand frame (hand z = approach direction; it points down at the home pose).
 FINGER_RADIUS = 0.01
 FINGER_OPEN = 0.065  # finger slide at fully open: inner surface 5.5 cm from the TCP axis
 FINGER_CLOSED_TARGET = -0.04  # set-point beyond contact so the 30 N force limit sets the grip force
 FINGER_TIP = 0.02  # fingertips 2 cm below the TCP
+# Finger pads: two horizontal capsules per finger (axis along hand x). A vertical round finger pinching a
+# round cup pushes it out sideways once it is off-centre (the contact normal tilts with the offset) and
+# the soft contacts let it creep out within seconds; a horizontal pad keeps the normal along the closing
+# axis for offsets up to +-PAD_HALF, and two pads at different heights resist the cup swinging.
+PAD_HALF = 0.018
+PAD_Z = (-0.012, 0.01)
 PALM_Z = -0.075  # palm capsule 7.5 cm above the TCP, clear of the cup top when grasping at the centre
 
 # Position-servo gains (kp, kv) of the TCP slides; the experts feed forward the lag v * kv / kp.
@@ -51,6 +58,12 @@ def _cup_bodies(n_cups: int) -> str:
             f'<freejoint name="cup{i}"/>'
             f'<geom name="cup{i}" type="cylinder" size="{CUP_RADIUS} {CUP_HALF_HEIGHT}" mass="{CUP_MASS}" '
             f'rgba="{colors[i % len(colors)]}" contype="0" conaffinity="0"/>'
+            # Floor contact through a thin box inscribed in the base (box-plane is robust in MJX):
+            # MJX 3.17's plane_cylinder picks its contact directions from a float32 near-zero vector
+            # when the cup stands upright with some yaw, and lifts the cup ~9 mm at yaw ~ +-2 rad.
+            f'<geom name="cup{i}_base" type="box" size="{BASE_HALF} {BASE_HALF} 0.004" '
+            f'pos="0 0 {-CUP_HALF_HEIGHT + 0.004}" mass="0" rgba="{colors[i % len(colors)]}" '
+            'contype="0" conaffinity="0" group="3"/>'
             "</body>"
         )
     return "\n".join(out)
@@ -62,8 +75,8 @@ def _pairs(n_cups: int, floor_condim: int) -> str:
         cup = f"cup{i}"
         # condim 1 (frictionless) when the belt friction is emulated by xfrc_applied, else table friction.
         # Default (softer) solref/solimp here: the stiff grasp parameters made a standing cup rock in float32.
-        out.append(f'<pair geom1="floor" geom2="{cup}" condim="{floor_condim}" friction="1 1 0.005 0.0001 0.0001"/>')
-        for g in ("finger_l", "finger_r"):
+        out.append(f'<pair geom1="floor" geom2="{cup}_base" condim="{floor_condim}" friction="1 1 0.005 0.0001 0.0001"/>')
+        for g in ("finger_l_pad0", "finger_l_pad1", "finger_r_pad0", "finger_r_pad1"):
             out.append(f'<pair geom1="{g}" geom2="{cup}" condim="3" friction="1.5 1.5 0.005 0.0001 0.0001" {_CONTACT}/>')
         out.append(f'<pair geom1="palm" geom2="{cup}" condim="3" friction="1 1 0.005 0.0001 0.0001" {_CONTACT}/>')
         for j in range(i + 1, n_cups):
@@ -98,14 +111,22 @@ def _gripper() -> str:
           <body name="finger_l" gravcomp="1">
             <joint name="finger_l" type="slide" axis="0 1 0" range="0 {FINGER_OPEN}" armature="0.01"/>
             <inertial pos="0 0 -0.02" mass="0.03" diaginertia="2e-5 2e-5 2e-5"/>
-            <geom name="finger_l" type="capsule" fromto="0 0 {PALM_Z + 0.01} 0 0 {FINGER_TIP}" size="{FINGER_RADIUS}"
+            <geom name="finger_l" type="capsule" fromto="0 0 {PALM_Z + 0.01} 0 0 {PAD_Z[0] - 0.012}" size="0.006"
                   rgba="0.2 0.2 0.22 1" contype="0" conaffinity="0"/>
+            <geom name="finger_l_pad0" type="capsule" fromto="-{PAD_HALF} 0 {PAD_Z[0]} {PAD_HALF} 0 {PAD_Z[0]}"
+                  size="{FINGER_RADIUS}" rgba="0.2 0.2 0.22 1" contype="0" conaffinity="0"/>
+            <geom name="finger_l_pad1" type="capsule" fromto="-{PAD_HALF} 0 {PAD_Z[1]} {PAD_HALF} 0 {PAD_Z[1]}"
+                  size="{FINGER_RADIUS}" rgba="0.2 0.2 0.22 1" contype="0" conaffinity="0"/>
           </body>
           <body name="finger_r" gravcomp="1">
             <joint name="finger_r" type="slide" axis="0 -1 0" range="0 {FINGER_OPEN}" armature="0.01"/>
             <inertial pos="0 0 -0.02" mass="0.03" diaginertia="2e-5 2e-5 2e-5"/>
-            <geom name="finger_r" type="capsule" fromto="0 0 {PALM_Z + 0.01} 0 0 {FINGER_TIP}" size="{FINGER_RADIUS}"
+            <geom name="finger_r" type="capsule" fromto="0 0 {PALM_Z + 0.01} 0 0 {PAD_Z[0] - 0.012}" size="0.006"
                   rgba="0.2 0.2 0.22 1" contype="0" conaffinity="0"/>
+            <geom name="finger_r_pad0" type="capsule" fromto="-{PAD_HALF} 0 {PAD_Z[0]} {PAD_HALF} 0 {PAD_Z[0]}"
+                  size="{FINGER_RADIUS}" rgba="0.2 0.2 0.22 1" contype="0" conaffinity="0"/>
+            <geom name="finger_r_pad1" type="capsule" fromto="-{PAD_HALF} 0 {PAD_Z[1]} {PAD_HALF} 0 {PAD_Z[1]}"
+                  size="{FINGER_RADIUS}" rgba="0.2 0.2 0.22 1" contype="0" conaffinity="0"/>
           </body>
         </body>
       </body>

@@ -186,3 +186,15 @@ def rollout_fn(env: Env, policy: Callable, n_steps: int) -> Callable:
         return jax.lax.scan(body, state, jax.random.split(key, n_steps))
 
     return jax.jit(jax.vmap(one))
+
+
+@functools.lru_cache(maxsize=None)
+def jit_reset(env: Env) -> Callable:
+    """The shared `jax.jit(env.reset)` of an env (one compiled program per process)."""
+    return jax.jit(env.reset)
+
+
+@functools.lru_cache(maxsize=None)
+def jit_step(env: Env) -> Callable:
+    """The shared `jax.jit(env.step)` of an env (one compiled program per process)."""
+    return jax.jit(env.step)

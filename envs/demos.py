@@ -1,0 +1,255 @@
+"""Batched demonstration generation with the scripted experts, and RoboMimic-layout HDF5 files.
+
+    secd-demos --task conveyor_cup --episodes 200 --out data/conveyor.hdf5 [--batch 256] [--seed 0]
+               [--noise 1.0] [--set belt_speed=0.2 --set pair_prob=1.0]
+
+Generation runs the compiled `jit(vmap(scan(expert -> step)))` of `envs.rollout_fn` over chunks of
+`chunk` control steps (the progress bar advances per chunk), keeps the successful episodes, trims each
+one after its first success step, and writes them in the RoboMimic layout:
+
+  data                      attrs: total (samples), env_args (JSON: env_name, env_kwargs, obs_keys,
+                                   obs_sizes, state_layout, ...), complete (bool, written LAST)
+  data/demo_i               attrs: num_samples; datasets:
+      obs/<key> [T, size]   one dataset per observation field (see the env module docstring)
+      actions   [T, 10]     the action taken at step t
+      states    [T, S]      simulator state before step t: concat(qpos, qvel, mocap_pos) (layout in
+                            env_args["state_layout"]; RoboMimic stores MuJoCo's flat state here)
+      rewards   [T]         reward after step t (1.0 once the task is solved)
+      dones     [T]         done after step t (1 at the last step of a trimmed successful episode)
+
+A file is written to `<out>.tmp-<pid>` and renamed into place after `complete` is set, so an interrupted
+run never leaves a file that looks complete; `read_demos` raises `IncompleteDemoFileError` on a
+truncated file or one whose `complete` flag is false (files from RoboMimic itself carry no such flag
+and are accepted after a structural check).
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import dataclasses
+import json
+import os
+import time
+from typing import Any, Iterator
+
+import h5py
+import numpy as np
+
+from secd_jax import _validate as V
+
+
+class IncompleteDemoFileError(ValueError):
+    """The demo file is truncated, was interrupted while being written, or is internally inconsistent."""
+
+
+# ----------------------------------------------------------------------------------------- writing
+def env_args(env) -> dict:
+    """JSON-serialisable description of the env that produced the demos (RoboMimic's `env_args`)."""
+    cfg = dataclasses.asdict(env.config)
+    m = env.mj_model
+    return {
+        "env_name": env.name,
+        "type": "secd_jax.mjx",
+        "env_kwargs": cfg,
+        "obs_keys": list(env.obs_keys),
+        "obs_sizes": dict(env.obs_sizes),
+        "action_size": int(env.action_size),
+        "state_layout": {"qpos": int(m.nq), "qvel": int(m.nv), "mocap_pos": int(3 * m.nmocap)},
+        "control_hz": 1.0 / env.config.ctrl_dt,
+    }
+
+
+def write_demos(path: str, episodes: list[dict], meta: dict) -> None:
+    """Write episodes atomically. episodes[i]: obs {key: [T, size]}, actions [T, 10], states [T, S],
+    rewards [T], dones [T]."""
+    path = os.fspath(path)
+    tmp = f"{path}.tmp-{os.getpid()}"
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    try:
+        with h5py.File(tmp, "w") as f:
+            grp = f.create_group("data")
+            grp.attrs["complete"] = False
+            grp.attrs["env_args"] = json.dumps(meta)
+            total = 0
+            for i, ep in enumerate(episodes):
+                T = int(np.shape(ep["actions"])[0])
+                d = grp.create_group(f"demo_{i}")
+                d.attrs["num_samples"] = T
+                for k, v in ep["obs"].items():
+                    d.create_dataset(f"obs/{k}", data=np.asarray(v, np.float32))
+                d.create_dataset("actions", data=np.asarray(ep["actions"], np.float32))
+                d.create_dataset("states", data=np.asarray(ep["states"], np.float64))
+                d.create_dataset("rewards", data=np.asarray(ep["rewards"], np.float32))
+                d.create_dataset("dones", data=np.asarray(ep["dones"], np.int64))
+                total += T
+            grp.attrs["total"] = total
+            f.flush()
+            grp.attrs["complete"] = True  # last: a crash before this line leaves complete=False
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+# ----------------------------------------------------------------------------------------- reading
+def _demo_names(grp) -> list[str]:
+    names = [k for k in grp.keys() if k.startswith("demo_")]
+    return sorted(names, key=lambda s: int(s.split("_")[1]))
+
+
+def read_demos(path: str, obs_keys: tuple[str, ...] | None = None) -> dict:
+    """Read a demo file -> {"env_args": dict, "demos": [{obs: {key: [T, size]}, actions, states,
+    rewards, dones}]}. Raises IncompleteDemoFileError with the reason on a truncated/incomplete file."""
+    path = os.fspath(path)
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"demo file not found: {path}")
+    try:
+        f = h5py.File(path, "r")
+    except OSError as err:
+        raise IncompleteDemoFileError(f"{path}: not a readable HDF5 file (truncated or corrupt?): {err}") from None
+    with f:
+        if "data" not in f:
+            raise IncompleteDemoFileError(f"{path}: no 'data' group (not a RoboMimic-layout demo file)")
+        grp = f["data"]
+        if "complete" in grp.attrs and not bool(grp.attrs["complete"]):
+            raise IncompleteDemoFileError(f"{path}: the writer did not finish (data.attrs['complete'] is False)")
+        meta = json.loads(grp.attrs["env_args"]) if "env_args" in grp.attrs else {}
+        demos, total = [], 0
+        try:
+            for name in _demo_names(grp):
+                d = grp[name]
+                T = int(d.attrs["num_samples"])
+                keys = list(d["obs"].keys()) if obs_keys is None else list(obs_keys)
+                ep = {
+                    "obs": {k: d["obs"][k][()] for k in keys},
+                    "actions": d["actions"][()],
+                    "states": d["states"][()] if "states" in d else None,
+                    "rewards": d["rewards"][()],
+                    "dones": d["dones"][()],
+                }
+                for k, v in [("actions", ep["actions"]), ("rewards", ep["rewards"]), ("dones", ep["dones"])] + [
+                    (f"obs/{k}", v) for k, v in ep["obs"].items()
+                ]:
+                    if v.shape[0] != T:
+                        raise IncompleteDemoFileError(f"{path}: {name}/{k} has {v.shape[0]} rows, num_samples says {T}")
+                demos.append(ep)
+                total += T
+        except (OSError, KeyError) as err:
+            raise IncompleteDemoFileError(f"{path}: damaged demo group ({err})") from None
+        if "total" in grp.attrs and int(grp.attrs["total"]) != total:
+            raise IncompleteDemoFileError(f"{path}: data.attrs['total'] = {int(grp.attrs['total'])} but demos hold {total}")
+    return {"env_args": meta, "demos": demos}
+
+
+# -------------------------------------------------------------------------------------- generation
+def _episodes_from_batch(env, traj: dict, keep_failures: bool = False) -> Iterator[dict]:
+    """traj arrays [B, T, ...] (numpy) -> successful episodes trimmed after their first success."""
+    succ = traj["success"]
+    for b in range(succ.shape[0]):
+        if succ[b].any():
+            T = int(np.argmax(succ[b])) + 1
+        elif keep_failures:
+            T = succ.shape[1]
+        else:
+            continue
+        states = np.concatenate([traj["qpos"][b, :T], traj["qvel"][b, :T], traj["mocap_pos"][b, :T]], -1)
+        dones = traj["done"][b, :T].astype(np.int64)
+        dones[-1] = 1
+        yield {
+            "obs": env.split_obs(traj["obs"][b, :T]),
+            "actions": traj["action"][b, :T],
+            "states": states,
+            "rewards": traj["reward"][b, :T],
+            "dones": dones,
+        }
+
+
+def generate(env, episodes: int, *, batch: int = 256, seed: int = 0, noise: float = 1.0, chunk: int = 40,
+             max_batches: int | None = None, progress: bool = True) -> tuple[list[dict], dict]:
+    """Roll out the expert in batches until `episodes` successful episodes are collected.
+
+    Returns (episodes, stats) with stats = attempts, successes, success_rate, seconds.
+    """
+    import jax
+    import jax.numpy as jnp
+    from tqdm import tqdm
+
+    import envs
+    from envs.experts import make_expert
+
+    V.check_int("episodes", episodes, min_value=1)
+    V.check_int("batch", batch, min_value=1)
+    V.check_int("chunk", chunk, min_value=1)
+    V.check_float("noise", noise, low=0.0, high=10.0)
+    horizon = env.config.episode_length
+    n_chunks = -(-horizon // chunk)
+    max_batches = max_batches or 4 * (-(-episodes // batch)) + 2
+    run = envs.rollout_fn(env, make_expert(env), chunk)
+    root = jax.random.PRNGKey(seed)
+    out: list[dict] = []
+    attempts = succ_total = 0
+    t0 = time.time()
+    bar = tqdm(total=episodes, desc=f"{env.name} demos", unit="ep", disable=not progress)
+    for bi in range(max_batches):
+        kb = jax.random.fold_in(root, bi)
+        states = envs.batch_reset(env, jax.random.split(jax.random.fold_in(kb, 0), batch))
+        args = (jnp.full(batch, noise, jnp.float32), jnp.zeros(batch, jnp.float32))
+        parts = []
+        for ci in range(n_chunks):
+            keys = jax.random.split(jax.random.fold_in(kb, ci + 1), batch)
+            states, tr = run(states, keys, *args)
+            parts.append(jax.device_get(tr))
+            bar.set_postfix(batch=bi, step=min((ci + 1) * chunk, horizon))
+        traj = {k: np.concatenate([p[k] for p in parts], 1)[:, :horizon] for k in parts[0]}
+        attempts += batch
+        succ_total += int(traj["success"].any(1).sum())
+        new = list(_episodes_from_batch(env, traj))[: episodes - len(out)]
+        out.extend(new)
+        bar.update(len(new))
+        if len(out) >= episodes:
+            break
+    bar.close()
+    stats = {"attempts": attempts, "successes": succ_total, "success_rate": succ_total / max(attempts, 1),
+             "seconds": time.time() - t0}
+    return out, stats
+
+
+def _parse_overrides(items: list[str]) -> dict[str, Any]:
+    out = {}
+    for item in items or []:
+        if "=" not in item:
+            raise ValueError(f"--set expects key=value; got {item!r}")
+        k, v = item.split("=", 1)
+        try:
+            out[k.strip()] = ast.literal_eval(v)
+        except (ValueError, SyntaxError):
+            out[k.strip()] = v
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    import envs
+
+    p = argparse.ArgumentParser(prog="secd-demos", description=__doc__.split("\n\n")[0])
+    p.add_argument("--task", required=True, choices=envs.registered())
+    p.add_argument("--episodes", type=int, default=200, help="successful episodes to write")
+    p.add_argument("--out", required=True, help="output .hdf5 path")
+    p.add_argument("--batch", type=int, default=256, help="parallel environments per rollout")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--noise", type=float, default=1.0, help="expert noise scale (0 = deterministic)")
+    p.add_argument("--chunk", type=int, default=40, help="control steps per compiled rollout call")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="env config override")
+    p.add_argument("--no-progress", action="store_true")
+    a = p.parse_args(argv)
+    env = envs.make(a.task, **_parse_overrides(a.set))
+    eps, stats = generate(env, a.episodes, batch=a.batch, seed=a.seed, noise=a.noise, chunk=a.chunk,
+                          progress=not a.no_progress)
+    meta = dict(env_args(env), generator={"seed": a.seed, "noise": a.noise, **stats})
+    write_demos(a.out, eps, meta)
+    print(json.dumps({"out": a.out, "episodes": len(eps), **stats}))
+    return 0 if len(eps) == a.episodes else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
