@@ -1,0 +1,102 @@
+"""Name -> policy family, so a table row differs only in the method (one trainer, one evaluator).
+
+    policy = make_policy("dp", None, {"state": (20,)}, 10, num_inference_steps=16)
+    policy = make_policy("onedp", cfg, obs_spec, da, teacher_params=dp_ema_params)  # distillation
+
+Names: 'secd' (variants A-D; 'A' is Native Drifting), 'dp', 'flow', 'mp1', 'edm' (CP's teacher),
+'cp' (CTM student, distilled from an 'edm' teacher), 'onedp' (OneDP-S / -D, distilled from a 'dp'
+teacher). `teacher_name(name)` says which family a distillation method's checkpoint must come from.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable, Mapping
+
+from secd_jax.policies import consistency, diffusion, flow, meanflow, onedp, secd
+from secd_jax.policies.base import NetworkConfig, Policy
+
+_FAMILIES: dict[str, tuple[type, Callable[..., Policy]]] = {
+    "secd": (secd.SECDConfig, secd.make),
+    "dp": (diffusion.DiffusionConfig, diffusion.make),
+    "flow": (flow.FlowConfig, flow.make),
+    "mp1": (meanflow.MeanFlowConfig, meanflow.make),
+    "edm": (consistency.EDMConfig, consistency.make_teacher),
+    "cp": (consistency.ConsistencyConfig, consistency.make),
+    "onedp": (onedp.OneDPConfig, onedp.make),
+}
+_TEACHERS = {"cp": "edm", "onedp": "dp"}
+POLICY_NAMES = tuple(_FAMILIES)
+
+
+def _family(name: str):
+    if name not in _FAMILIES:
+        raise ValueError(f"unknown policy {name!r}; policies: {', '.join(POLICY_NAMES)}")
+    return _FAMILIES[name]
+
+
+def config_classes() -> tuple[type, ...]:
+    """Every config dataclass a saved experiment config may name."""
+    return tuple(c for c, _ in _FAMILIES.values()) + (NetworkConfig,)
+
+
+def teacher_name(name: str) -> str | None:
+    """The family whose trained params a distillation method needs ('cp' -> 'edm', 'onedp' -> 'dp')."""
+    _family(name)
+    return _TEACHERS.get(name)
+
+
+def _shared_fields(cfg: Any) -> dict:
+    """horizon / n_obs_steps / network of any family's config (distillation ones read their teacher's)."""
+    return {k: getattr(cfg, k) for k in ("horizon", "n_obs_steps", "network") if hasattr(cfg, k)}
+
+
+def default_config(name: str, like: Any = None) -> Any:
+    """`name`'s default config; with `like` (another family's config) its horizon, history and network
+    are carried over (into the teacher's config for 'cp' / 'onedp'), so switching methods keeps the backbone."""
+    cls, _ = _family(name)
+    cfg = cls()
+    if like is None:
+        return cfg
+    shared = _shared_fields(like)
+    if hasattr(cfg, "teacher"):
+        return dataclasses.replace(cfg, teacher=dataclasses.replace(cfg.teacher, **shared))
+    return dataclasses.replace(cfg, **shared)
+
+
+def apply_overrides(cfg: Any, overrides: Mapping[str, Any]) -> Any:
+    """Replace fields of a (nested) frozen config: {'num_inference_steps': 8, 'teacher.network': net,
+    'network': {'down_dims': (64, 128)}}; an unknown field raises ValueError naming it."""
+    for key, value in overrides.items():
+        head, _, rest = key.partition(".")
+        names = [f.name for f in dataclasses.fields(cfg)]
+        if head not in names:
+            raise ValueError(f"{type(cfg).__name__} has no field {head!r}; fields: {', '.join(names)}")
+        current = getattr(cfg, head)
+        if rest:
+            value = apply_overrides(current, {rest: value})
+        elif isinstance(value, Mapping) and dataclasses.is_dataclass(current):
+            value = apply_overrides(current, value)
+        cfg = dataclasses.replace(cfg, **{head: value})
+    return cfg
+
+
+def make_policy(name: str, cfg: Any = None, obs_spec: Any = None, action_dim: int | None = None, *,
+                teacher_params: Any = None, **overrides) -> Policy:
+    """Build policy `name` from `cfg` (None = its default config) with keyword `overrides` applied.
+
+    teacher_params: the frozen teacher for 'cp' ('edm' params) and 'onedp' ('dp' params); ignored
+    elsewhere is an error (a teacher given to a non-distillation method is almost surely a mistake).
+    """
+    cls, make = _family(name)
+    cfg = cls() if cfg is None else cfg
+    if not isinstance(cfg, cls):
+        raise ValueError(f"policy {name!r} needs a {cls.__name__}; got {type(cfg).__name__}")
+    if obs_spec is None or action_dim is None:
+        raise ValueError("make_policy needs obs_spec and action_dim")
+    cfg = apply_overrides(cfg, overrides)
+    if name in _TEACHERS:
+        return make(cfg, obs_spec, action_dim, teacher_params=teacher_params)
+    if teacher_params is not None:
+        raise ValueError(f"policy {name!r} is not distilled; teacher_params is only for {sorted(_TEACHERS)}")
+    return make(cfg, obs_spec, action_dim)

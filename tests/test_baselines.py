@@ -1,0 +1,260 @@
+"""Baselines without training: DDPM/DDIM schedule values, the DDPM posterior in float64, the MeanFlow jvp
+target against finite differences, NFE counts and shapes of every policy, the registry."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from secd_jax.nn import unet
+from secd_jax.policies import consistency, diffusion, flow, meanflow, onedp, registry
+from secd_jax.policies.base import NetworkConfig
+
+TINY = NetworkConfig(down_dims=(16, 32), embed_dim=16, n_groups=4)
+ONE_LEVEL = NetworkConfig(down_dims=(16,), embed_dim=16, n_groups=4)  # fewer ops: cheaper compiles
+OBS = {"state": (3,)}
+DA = 2
+
+
+# ----------------------------------------------------------------------------------------- schedule
+def test_squaredcos_cap_v2_check_values():
+    sched = diffusion.make_schedule(100)  # float32, as diffusers stores it
+    assert abs(float(sched.betas[0]) - 0.000631) < 5e-7
+    assert abs(float(sched.alphas_cumprod[50]) - 0.478265) < 1e-6
+    assert float(sched.betas[99]) == pytest.approx(0.999, abs=1e-7)
+    b64 = diffusion.squaredcos_cap_v2_betas(100)
+    assert round(b64[0], 6) == 0.000631 and round(np.cumprod(1 - b64)[50], 6) == 0.478265 and b64[99] == 0.999
+    assert np.all(np.diff(b64) > 0)
+
+
+@pytest.mark.parametrize(
+    "n, expected",
+    [(1, [0]), (2, [50, 0]), (10, [90, 80, 70, 60, 50, 40, 30, 20, 10, 0]),
+     (16, [90, 84, 78, 72, 66, 60, 54, 48, 42, 36, 30, 24, 18, 12, 6, 0])],
+)
+def test_ddim_timesteps(n, expected):
+    np.testing.assert_array_equal(diffusion.ddim_timesteps(n, 100), expected)
+
+
+def test_ddpm_posterior_matches_float64_gaussian_product(x64):
+    """mu, var of q(x_{t-1} | x_t, x0) from the product of q(x_t | x_{t-1}) and q(x_{t-1} | x0), by hand."""
+    sched = diffusion.make_schedule(100, jnp.float64)
+    betas = diffusion.squaredcos_cap_v2_betas(100)
+    ab = np.cumprod(1.0 - betas)
+    rng = np.random.default_rng(0)
+    x0, xt = rng.normal(size=(2, 4, 16, 2))
+    for t in (1, 2, 37, 65, 98, 99):
+        ab_prev, a_t, b_t = ab[t - 1], 1.0 - betas[t], betas[t]
+        precision = 1.0 / (1.0 - ab_prev) + a_t / b_t
+        mean = (np.sqrt(ab_prev) * x0 / (1.0 - ab_prev) + np.sqrt(a_t) * xt / b_t) / precision
+        mu, var = diffusion.ddpm_posterior(sched, jnp.asarray(x0), jnp.asarray(xt), t)
+        np.testing.assert_allclose(np.asarray(mu), mean, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(float(var), 1.0 / precision, rtol=1e-12)
+    mu0, var0 = diffusion.ddpm_posterior(sched, jnp.asarray(x0), jnp.asarray(xt), 0)
+    np.testing.assert_allclose(np.asarray(mu0), x0, rtol=1e-12)  # ab_prev = 1: the mean is x0, no noise
+    assert float(var0) == 0.0
+
+
+def test_ddpm_and_ddim_steps(x64):
+    sched = diffusion.make_schedule(100, jnp.float64)
+    x, eps = jnp.full((1, 4, 2), 3.0), jnp.zeros((1, 4, 2))
+    # x0 = x / sqrt(ab) is clipped to 1; DDIM to t_prev < 0 returns the clipped x0 itself
+    np.testing.assert_allclose(diffusion.ddim_step(sched, x, eps, 10, -10), 1.0)
+    np.testing.assert_allclose(diffusion.ddim_step(sched, x, eps, 10, -10, clip=None), 3.0 / np.sqrt(sched.alphas_cumprod[10]))
+    noise = jnp.ones_like(x)
+    at0 = diffusion.ddpm_step(sched, x, eps, 0, noise)
+    np.testing.assert_allclose(at0, 1.0)  # no noise at t = 0
+    mu, var = diffusion.ddpm_posterior(sched, jnp.ones_like(x), x, 50)
+    np.testing.assert_allclose(diffusion.ddpm_step(sched, x, eps, 50, noise), mu + jnp.sqrt(var))
+
+
+# ----------------------------------------------------------------------------------------- MeanFlow
+def test_meanflow_jvp_target_matches_finite_difference(x64):
+    pol = meanflow.make(meanflow.MeanFlowConfig(network=ONE_LEVEL), OBS, DA)
+    net = pol.extras["backbone"]
+    params = jax.tree.map(lambda x: x.astype(jnp.float64), pol.init(jax.random.PRNGKey(0)))
+    k = jax.random.split(jax.random.PRNGKey(1), 4)
+    obs = jax.random.normal(k[0], (3, 2, 3), jnp.float64)
+    z = jax.random.normal(k[1], (3, 16, DA), jnp.float64)
+    v = jax.random.normal(k[2], (3, 16, DA), jnp.float64)
+    t, r = jnp.array([0.9, 0.6, 0.3]), jnp.array([0.2, 0.6, 0.05])
+    u, u_tgt = jax.jit(pol.extras["target"])(params, obs, z, t, r, v)
+    cond = net.encode(params, obs)
+    uf = jax.jit(lambda z_, t_, r_: net.apply(params, cond, z_, 100.0 * t_, 100.0 * r_))
+    v_hat = 2.0 * v - uf(z, t, t)  # the fixed guidance weight 2
+    h = 1e-7  # the index embedding sees 100 t: third derivatives ~1e6, so a small step keeps FD error ~1e-8
+    dudt = (uf(z + h * v_hat, t + h, r) - uf(z - h * v_hat, t - h, r)) / (2 * h)
+    expected = v_hat - (t - r)[:, None, None] * dudt
+    np.testing.assert_allclose(np.asarray(u), np.asarray(uf(z, t, r)), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(u_tgt), np.asarray(expected), rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(np.asarray(u_tgt[1]), np.asarray(v_hat[1]), atol=1e-12)  # r = t: instantaneous
+
+
+def test_meanflow_times_and_dispersive_loss():
+    cfg = meanflow.MeanFlowConfig(network=TINY)
+    t, r = meanflow.sample_times(jax.random.PRNGKey(0), 4000, cfg)
+    assert np.all(np.asarray(t >= r)) and np.all((np.asarray(t) > 0) & (np.asarray(t) < 1))
+    assert abs(float(jnp.mean(t == r)) - 0.5) < 0.03
+    f = jax.random.normal(jax.random.PRNGKey(1), (5, 4, 3))
+    d = np.sum((np.asarray(f).reshape(5, 1, -1) - np.asarray(f).reshape(1, 5, -1)) ** 2, -1) / 12
+    np.testing.assert_allclose(meanflow.dispersive_loss(f), np.log(np.mean(np.exp(-d))), rtol=1e-5)
+    same = jnp.ones((5, 4, 3))
+    np.testing.assert_allclose(meanflow.dispersive_loss(same), 0.0, atol=1e-6)  # collapsed features: maximal
+    assert cfg.levels == (0, 1) and meanflow.MeanFlowConfig(network=NetworkConfig()).levels == (1, 2)
+
+
+# ----------------------------------------------------------------------------------------- surfaces
+def _policies():
+    edm_cfg = consistency.EDMConfig(network=TINY, num_inference_steps=3)
+    dp_cfg = diffusion.DiffusionConfig(network=TINY, num_inference_steps=4)
+    return {
+        "dp-ddim4": (diffusion.make(dp_cfg, OBS, DA), 4),
+        "dp-ddpm": (diffusion.make(diffusion.DiffusionConfig(network=TINY, sampler="ddpm"), OBS, DA), 100),
+        "flow3": (flow.make(flow.FlowConfig(network=TINY, num_inference_steps=3), OBS, DA), 3),
+        "mp1": (meanflow.make(meanflow.MeanFlowConfig(network=TINY), OBS, DA), 1),
+        "edm": (consistency.make_teacher(edm_cfg, OBS, DA), 5),
+        "cp1": (consistency.make(consistency.ConsistencyConfig(teacher=edm_cfg), OBS, DA), 1),
+        "cp3": (consistency.make(consistency.ConsistencyConfig(teacher=edm_cfg, num_inference_steps=3), OBS, DA), 3),
+        "onedp-s": (onedp.make(onedp.OneDPConfig(teacher=dp_cfg), OBS, DA), 1),
+        "onedp-d": (onedp.make(onedp.OneDPConfig(variant="D", teacher=dp_cfg), OBS, DA), 1),
+    }
+
+
+POLICIES = _policies()
+
+
+def _count_marked(jaxpr, name: str) -> int:
+    """Calls of the nested jit `name` in a closed jaxpr, times the trip counts of enclosing scans."""
+    total = 0
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name in ("jit", "pjit") and eqn.params.get("name") == name:
+            total += 1
+            continue
+        if eqn.primitive.name == "while":
+            inner = _count_marked(eqn.params["body_jaxpr"].jaxpr, name)
+            assert inner == 0, "a network evaluation inside a while loop has no static trip count"
+            continue
+        mult = eqn.params.get("length", 1) if eqn.primitive.name == "scan" else 1
+        subs = [v for v in eqn.params.values() if hasattr(v, "jaxpr") or hasattr(v, "eqns")]
+        subs += [b for v in eqn.params.values() if isinstance(v, tuple) for b in v if hasattr(b, "jaxpr")]
+        counts = [_count_marked(getattr(j, "jaxpr", j), name) for j in subs]
+        if eqn.primitive.name == "cond":
+            total += max(counts, default=0)
+        else:
+            total += mult * sum(counts)
+    return total
+
+
+@pytest.mark.parametrize("name", list(POLICIES))
+def test_sample_shape_and_counted_nfe(name, monkeypatch):
+    """Trace the sampler (as jit does) with every U-Net evaluation marked as a nested jit and count the
+    marks, multiplying by the trip count of the enclosing scans (fori_loop with static bounds)."""
+    pol, nfe = POLICIES[name]
+    assert pol.nfe == nfe
+    original = unet.apply_features
+
+    def counting(params, cfg, sample, *args, **kwargs):
+        def nfe_marker(p, x, rest):
+            return original(p, cfg, x, *rest, **kwargs)
+
+        return jax.jit(nfe_marker)(params, sample, args)
+
+    monkeypatch.setattr(unet, "apply_features", counting)
+    params = jax.eval_shape(pol.init, jax.random.PRNGKey(0))
+    obs = jax.ShapeDtypeStruct((2, 2, 3), jnp.float32)
+    closed = jax.make_jaxpr(pol.sample_fn)(params, obs, jax.random.PRNGKey(2))
+    assert _count_marked(closed.jaxpr, "nfe_marker") == nfe
+    shapes = jax.eval_shape(pol.sample_fn, params, obs, jax.random.PRNGKey(2))
+    assert shapes.shape == (2, 16, DA) and shapes.dtype == jnp.float32
+
+
+def test_sampler_overrides_and_warm_starts():
+    dp, _ = POLICIES["dp-ddim4"]
+    params = jax.eval_shape(dp.init, jax.random.PRNGKey(0))
+    obs = jnp.zeros((2, 2, 3))
+    one = jax.eval_shape(lambda p: dp.sample_fn(p, obs, jax.random.PRNGKey(0), num_steps=1), params)
+    assert one.shape == (2, 16, DA)
+    with pytest.raises(ValueError, match="sampler must be one of"):
+        dp.sample_fn(params, obs, jax.random.PRNGKey(0), sampler="euler")
+    # OneDP copies the teacher into generator and psi; CP's zero-initialised s-embedding computes the teacher
+    dp_cfg = diffusion.DiffusionConfig(network=ONE_LEVEL)
+    teacher = jax.jit(diffusion.make(dp_cfg, OBS, DA).init)(jax.random.PRNGKey(0))
+    od = onedp.make(onedp.OneDPConfig(teacher=dp_cfg), OBS, DA, teacher_params=teacher)
+    p = od.init(jax.random.PRNGKey(5))
+    assert set(p) == {"generator", "psi"}
+    for sub in ("generator", "psi"):
+        jax.tree.map(np.testing.assert_array_equal, p[sub], teacher)
+    edm_cfg = consistency.EDMConfig(network=ONE_LEVEL)
+    edm = consistency.make_teacher(edm_cfg, OBS, DA)
+    tp = jax.jit(edm.init)(jax.random.PRNGKey(3))
+    cp = consistency.make(consistency.ConsistencyConfig(teacher=edm_cfg), OBS, DA, teacher_params=tp)
+    x = jax.random.normal(jax.random.PRNGKey(6), (2, 16, DA))
+    sig, s = jnp.full((2,), 3.0), jnp.full((2,), 0.5)
+
+    @jax.jit
+    def both(tp):
+        sp = cp.init(jax.random.PRNGKey(4))
+        cond = edm.extras["backbone"].encode(tp, obs)
+        return edm.extras["denoise"](tp, cond, x, sig), cp.extras["G"](sp, cond, x, sig, s)
+
+    d_teacher, g = both(tp)
+    ratio = (s / sig)[:, None, None]
+    np.testing.assert_allclose(g, ratio * x + (1 - ratio) * d_teacher, rtol=1e-5, atol=1e-6)
+
+
+def test_distillation_needs_a_teacher():
+    batch = {"obs": jnp.zeros((2, 2, 3)), "actions": jnp.zeros((2, 16, DA))}
+    for name in ("onedp-s", "cp1"):
+        pol, _ = POLICIES[name]
+        with pytest.raises(ValueError, match="teacher_params"):
+            jax.eval_shape(pol.loss_fn, jax.eval_shape(pol.init, jax.random.PRNGKey(0)), batch, jax.random.PRNGKey(0))
+
+
+def test_karras_sigmas():
+    sig = consistency.karras_sigmas(consistency.EDMConfig())
+    assert sig.shape == (80,) and sig[0] == pytest.approx(80.0) and sig[-1] == pytest.approx(0.02)
+    assert np.all(np.diff(sig) < 0)
+
+
+# ----------------------------------------------------------------------------------------- registry
+def test_registry_names_and_defaults():
+    assert set(registry.POLICY_NAMES) >= {"secd", "dp", "flow", "onedp", "cp", "mp1"}
+    assert registry.teacher_name("onedp") == "dp" and registry.teacher_name("cp") == "edm"
+    assert registry.teacher_name("flow") is None
+    like = registry.default_config("secd")
+    like = registry.apply_overrides(like, {"network": {"down_dims": (16, 32), "embed_dim": 16, "n_groups": 4}})
+    dp_cfg = registry.default_config("dp", like=like)
+    assert dp_cfg.network == like.network and dp_cfg.horizon == 16
+    assert registry.default_config("onedp", like=like).teacher.network == like.network
+    for name in registry.POLICY_NAMES:
+        cfg = registry.default_config(name, like=like)
+        assert isinstance(cfg, registry.config_classes())
+        pol = registry.make_policy(name, cfg, OBS, DA)
+        assert pol.horizon == 16 and pol.action_dim == DA and pol.nfe >= 1
+    pol = registry.make_policy("dp", None, OBS, DA, num_inference_steps=8, network=TINY)
+    assert pol.nfe == 8
+    assert registry.make_policy("cp", None, OBS, DA, **{"teacher.network": TINY}).cfg.network == TINY
+    with pytest.raises(ValueError, match="unknown policy"):
+        registry.make_policy("idp", None, OBS, DA)
+    with pytest.raises(ValueError, match="has no field 'steps'"):
+        registry.make_policy("flow", None, OBS, DA, steps=3)
+    with pytest.raises(ValueError, match="not distilled"):
+        registry.make_policy("flow", None, OBS, DA, teacher_params={})
+
+
+@pytest.mark.parametrize(
+    "make, match",
+    [
+        (lambda: diffusion.DiffusionConfig(sampler="euler"), "sampler must be one of"),
+        (lambda: diffusion.DiffusionConfig(num_inference_steps=101), "num_inference_steps must be <= 100"),
+        (lambda: flow.FlowConfig(num_inference_steps=0), "num_inference_steps must be >= 1"),
+        (lambda: meanflow.MeanFlowConfig(equal_fraction=1.5), "equal_fraction must lie in"),
+        (lambda: consistency.EDMConfig(sigma_max=0.01), "sigma_max must lie in"),
+        (lambda: onedp.OneDPConfig(variant="X"), "variant must be one of"),
+        (lambda: onedp.OneDPConfig(k_min=50, k_max=10), "k_max must be >= 50"),
+        (lambda: flow.FlowConfig(horizon=18), "horizon must be divisible by 4"),
+    ],
+)
+def test_bad_configs(make, match):
+    with pytest.raises(ValueError, match=match):
+        make()
