@@ -16,7 +16,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-AMPLITUDE = 0.6
+AMPLITUDE = 0.9
 
 
 def sample(key: jax.Array, batch_size: int, horizon: int = 16, n_obs_steps: int = 2) -> dict[str, jax.Array]:

@@ -43,6 +43,9 @@ class SECDConfig:
     num_curve_samples: J (None = H).
     temperatures: drifting kernel temperatures.
     per_timestep_drift: the per-time-step drifting variant instead of the flattened one.
+    curve_head_init: 'zero' (the paper: the initial curve is 0 for every latent) or 'default' (PyTorch's
+      Linear init, as DP's output conv): with a zero curve every candidate starts identical, so the
+      drifting field's repulsion between candidates starts at zero too (see the note in the README).
     network: the encoder + U-Net settings.
     """
 
@@ -58,9 +61,12 @@ class SECDConfig:
     num_curve_samples: int | None = None
     temperatures: tuple[float, ...] = drifting.DEFAULT_TEMPERATURES
     per_timestep_drift: bool = False
+    curve_head_init: str = "zero"
     network: NetworkConfig = NetworkConfig()
 
     def __post_init__(self):
+        if self.curve_head_init not in ("zero", "default"):
+            raise ValueError(f"SECDConfig.curve_head_init must be 'zero' or 'default'; got {self.curve_head_init!r}")
         if self.variant not in VARIANTS:
             raise ValueError(f"SECDConfig.variant must be one of {VARIANTS}; got {self.variant!r}")
         if not isinstance(self.network, NetworkConfig):
@@ -120,7 +126,10 @@ def make(cfg: SECDConfig, obs_spec: Any, action_dim: int) -> Policy:
         if cfg.uses_heads:
             # The heads replace DP's final 1x1 conv, so it is not a parameter of B/C/D.
             net["final"] = {"block": net["final"]["block"]}
-            params["heads"] = {"curve": zero_linear(d0, da)}
+            curve_head = zero_linear(d0, da)
+            if cfg.curve_head_init == "default":
+                curve_head = layers.init_linear(jax.random.fold_in(k_unet, 1), d0, da)
+            params["heads"] = {"curve": curve_head}
             if cfg.learned_clock:
                 params["heads"]["clock"] = zero_linear(d0, 1)
         return params
