@@ -12,13 +12,13 @@ import pytest
 import envs
 from envs.experts import make_expert
 
-BATCH = 64  # one batch size for every batched rollout in the suite (one compiled program per env)
+BATCH = 32  # one batch size for every batched rollout in the suite (one compiled program per env)
 CHUNK = 40  # control steps per compiled rollout call
 DOCUMENTED_OBS = {"conveyor_cup": 25, "cup_place": 19}
 
 
 def rollout(env, keys_seed: int, n_steps: int, random_prob: float, noise: float = 1.0):
-    """Shared batched rollout (reset + n_steps) -> (final states, traj dict [B, n_steps, ...] numpy)."""
+    """Shared batched rollout of BATCH envs (reset + n_steps) -> (final states, traj [B, n_steps, ...])."""
     run = envs.rollout_fn(env, make_expert(env), CHUNK)
     root = jax.random.PRNGKey(keys_seed)
     states = envs.batch_reset(env, jax.random.split(root, BATCH))
@@ -65,9 +65,11 @@ def test_api_jit_reset_step_obs_and_determinism(name):
 @pytest.mark.parametrize("name", envs.registered())
 def test_random_actions_no_nan(name):
     env = envs.make(name)
-    states, traj = rollout(env, 11, 200, random_prob=1.0)
+    # 64 envs x 200 steps as two calls of the shared batch-32 program
+    trajs = [rollout(env, 11 + i, 200, random_prob=1.0)[1] for i in range(2)]
+    traj = {k: np.concatenate([t[k] for t in trajs], 0) for k in ("obs", "qvel")}
     obs = traj["obs"][:, :200]
-    assert obs.shape == (BATCH, 200, env.observation_size)
+    assert obs.shape == (64, 200, env.observation_size)
     assert np.isfinite(obs).all(), "NaN/inf observation under random actions"
     assert np.isfinite(traj["qvel"]).all()
     # random actions really moved the gripper around (the test would be vacuous otherwise)

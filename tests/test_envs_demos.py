@@ -1,0 +1,91 @@
+"""Demo generation -> RoboMimic-layout HDF5 -> read back; interrupted/truncated files are detected."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+
+import h5py
+import numpy as np
+import pytest
+
+import envs
+from envs import demos
+
+
+@pytest.fixture(scope="module")
+def cup_place_demos(tmp_path_factory):
+    env = envs.make("cup_place")
+    # batch 32 / chunk 40: the same compiled rollout as the env and expert tests
+    eps, stats = demos.generate(env, 3, batch=32, seed=7, chunk=40, max_batches=1, progress=False)
+    path = tmp_path_factory.mktemp("demos") / "cup_place.hdf5"
+    demos.write_demos(path, eps, demos.env_args(env))
+    return env, eps, stats, path
+
+
+def test_generate_and_round_trip(cup_place_demos):
+    env, eps, stats, path = cup_place_demos
+    assert len(eps) == 3 and stats["success_rate"] >= 0.9
+    assert not [p for p in os.listdir(path.parent) if ".tmp-" in p]
+    f = demos.read_demos(path)
+    meta = f["env_args"]
+    assert meta["env_name"] == "cup_place" and meta["obs_keys"] == list(env.obs_keys)
+    assert meta["env_kwargs"]["episode_length"] == env.config.episode_length
+    assert len(f["demos"]) == 3
+    for ep, back in zip(eps, f["demos"]):
+        assert set(back["obs"]) == set(env.obs_keys)
+        for k in env.obs_keys:
+            np.testing.assert_array_equal(back["obs"][k], ep["obs"][k])
+        for k in ("actions", "states", "rewards", "dones"):
+            np.testing.assert_array_equal(back[k], ep[k])
+        T = len(back["actions"])
+        assert back["actions"].shape == (T, 10)
+        assert back["rewards"][-1] == 1.0 and back["dones"][-1] == 1 and back["dones"][:-1].sum() == 0
+        # the flat policy vector is the concatenation of the stored fields in obs_keys order
+        assert env.concat_obs(back["obs"]).shape == (T, env.observation_size)
+    with h5py.File(path, "r") as h:
+        assert bool(h["data"].attrs["complete"])
+        assert int(h["data"].attrs["total"]) == sum(len(e["actions"]) for e in eps)
+        assert int(h["data/demo_0"].attrs["num_samples"]) == len(eps[0]["actions"])
+        json.loads(h["data"].attrs["env_args"])
+    # chosen keys only
+    sub = demos.read_demos(path, obs_keys=("tcp_pos", "goal_pos"))
+    assert set(sub["demos"][0]["obs"]) == {"tcp_pos", "goal_pos"}
+
+
+def test_truncated_and_incomplete_files_are_detected(cup_place_demos, tmp_path):
+    _, eps, _, path = cup_place_demos
+    cut = tmp_path / "cut.hdf5"
+    data = path.read_bytes()
+    cut.write_bytes(data[: len(data) // 2])
+    with pytest.raises(demos.IncompleteDemoFileError, match="truncated"):
+        demos.read_demos(cut)
+    # a writer killed before its last line: complete stays False
+    unfinished = tmp_path / "unfinished.hdf5"
+    shutil.copy(path, unfinished)
+    with h5py.File(unfinished, "a") as h:
+        h["data"].attrs["complete"] = False
+    with pytest.raises(demos.IncompleteDemoFileError, match="did not finish"):
+        demos.read_demos(unfinished)
+    # inconsistent sample counts
+    bad = tmp_path / "bad.hdf5"
+    shutil.copy(path, bad)
+    with h5py.File(bad, "a") as h:
+        h["data/demo_0"].attrs["num_samples"] = 1
+    with pytest.raises(demos.IncompleteDemoFileError, match="num_samples"):
+        demos.read_demos(bad)
+    # a write that fails midway leaves neither the target nor a temp file behind
+    target = tmp_path / "never.hdf5"
+    broken = [dict(eps[0]), {"obs": {}, "actions": None, "states": None, "rewards": None, "dones": None}]
+    with pytest.raises(Exception):
+        demos.write_demos(target, broken, {"env_name": "cup_place"})
+    assert not target.exists() and not list(tmp_path.glob("never.hdf5.tmp-*"))
+
+
+def test_cli_arguments_are_validated():
+    with pytest.raises(ValueError, match="key=value"):
+        demos._parse_overrides(["belt_speed"])
+    assert demos._parse_overrides(["belt_speed=0.2", "n_cups=2"]) == {"belt_speed": 0.2, "n_cups": 2}
+    with pytest.raises(SystemExit):
+        demos.main(["--task", "nope", "--out", "x.hdf5"])

@@ -1,0 +1,53 @@
+"""Headless rendering of a demo file to mp4 + contact sheet through the CLI (software EGL on CPU)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from test_envs_demos import cup_place_demos  # noqa: F401  (shared module fixture: one generated file)
+
+_PROBE = (
+    "import mujoco; m = mujoco.MjModel.from_xml_string('<mujoco><worldbody><geom size=\"1\"/></worldbody></mujoco>');"
+    "r = mujoco.Renderer(m, 16, 16); r.update_scene(mujoco.MjData(m)); r.render(); r.close()"
+)
+
+
+def _gl_backend() -> str | None:
+    """First MUJOCO_GL backend that can render here (egl, then osmesa), or None."""
+    for backend in ("egl", "osmesa"):
+        env = dict(os.environ, MUJOCO_GL=backend)
+        if backend == "osmesa":
+            env["PYOPENGL_PLATFORM"] = "osmesa"
+        r = subprocess.run([sys.executable, "-c", _PROBE], env=env, capture_output=True, timeout=120)
+        if r.returncode == 0:
+            return backend
+    return None
+
+
+def test_render_cli_mp4_and_contact_sheet(cup_place_demos, tmp_path):  # noqa: F811
+    backend = _gl_backend()
+    if backend is None:
+        pytest.skip("no headless GL backend: install libegl1 + libgl1-mesa-dri (egl) or libosmesa6 (osmesa)")
+    _, eps, _, path = cup_place_demos
+    out, sheet = tmp_path / "ep.mp4", tmp_path / "ep.png"
+    env = dict(os.environ, MUJOCO_GL=backend)
+    cmd = [sys.executable, "-m", "envs.render", "--demos", str(path), "--episode", "1", "--out", str(out),
+           "--sheet", str(sheet), "--stride", "3", "--width", "160", "--height", "120"]
+    r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300, cwd=os.getcwd())
+    assert r.returncode == 0, r.stderr[-3000:]
+    info = json.loads(r.stdout.strip().splitlines()[-1])
+    assert info["frames"] == -(-len(eps[1]["actions"]) // 3)
+    assert out.stat().st_size > 1000
+    import imageio.v2 as imageio
+
+    img = imageio.imread(sheet)
+    assert img.ndim == 3 and img.shape[2] == 3 and img.shape[0] > 120 and img.shape[1] > 4 * 160
+    assert np.asarray(img).std() > 5  # not a blank image
+    frames = imageio.mimread(out)
+    assert len(frames) == info["frames"] and frames[0].shape[:2] == (120, 160)
