@@ -56,7 +56,7 @@ def ensure_demos(cfg: config_lib.ExperimentConfig, env, run_dir: pathlib.Path) -
 
 def obs_indices(env, keys: tuple[str, ...]) -> np.ndarray:
     """Positions of the chosen obs fields inside the env's flat observation, in `keys` order."""
-    slices = env.obs_slices
+    slices = env.obs_slices()
     unknown = [k for k in keys if k not in slices]
     if unknown:
         raise ValueError(f"task.obs_keys has unknown field(s) {unknown}; {env.name} observes {list(slices)}")
