@@ -3,6 +3,8 @@
     secd train                                   # the quickstart preset (small CPU job, a few minutes)
     secd train --preset cup_place --policy.variant=B --train.seeds=3 --run.out_dir=runs/b
     secd train --run.out_dir=runs/x --run.resume=true          # continue where it stopped
+    secd train --policy dp --run.out_dir=runs/dp                # a baseline, same trainer and evaluator
+    secd train --policy onedp --teacher.checkpoint=runs/dp/best.npz --run.out_dir=runs/onedp
     secd eval --checkpoint runs/quickstart/best.npz --eval.num_episodes=1000 --eval.inference_delay=2
     secd demos --task conveyor_cup --episodes 200 --out data/conveyor.hdf5
     secd render --demos data/conveyor.hdf5 --episode 0 --out ep0.mp4
@@ -18,10 +20,22 @@ import pathlib
 import sys
 
 
+ALIASES = {"policy": "policy_name", "teacher.checkpoint": "teacher_checkpoint"}
+
+
 def _split_overrides(items: list[str]) -> list[str]:
     out = []
+    items = list(items)
+    # `--policy onedp` (a separate value) is accepted for the method switch
+    for i, item in enumerate(items[:-1]):
+        if item in ("--policy", "policy") and "=" not in items[i + 1]:
+            items[i : i + 2] = [f"policy={items[i + 1]}"]
+            break
     for item in items:
         item = item[2:] if item.startswith("--") else item
+        key = item.split("=", 1)[0]
+        if key in ALIASES:
+            item = ALIASES[key] + item[len(key):]
         if "=" not in item:
             raise SystemExit(f"secd: override {item!r} must look like section.field=value")
         out.append(item)

@@ -69,16 +69,20 @@ class RunConfig:
 
 @dataclasses.dataclass(frozen=True)
 class ExperimentConfig:
+    """teacher_checkpoint: for distilled methods ('onedp' from a 'dp' run, 'cp' from an 'edm' run), the
+    teacher run's checkpoint; its EMA parameters (seed 0) are frozen inside the student policy."""
+
     task: TaskConfig = TaskConfig()
     policy_name: str = "secd"
     policy: Any = SECDConfig()
+    teacher_checkpoint: str | None = None
     train: TrainConfig = TrainConfig()
     eval: EvalConfig = EvalConfig()
     run: RunConfig = RunConfig()
 
 
 # Sections whose change makes a checkpoint unusable for --resume (eval/run settings may change).
-STATE_SECTIONS = ("task", "policy_name", "policy", "train")
+STATE_SECTIONS = ("task", "policy_name", "policy", "teacher_checkpoint", "train")
 
 
 def preset(name: str) -> ExperimentConfig:

@@ -74,7 +74,10 @@ def prepare(cfg: config_lib.ExperimentConfig, run_dir: pathlib.Path):
     train_store, val_store = data_lib.split_store(store)
     obs_norm = normalizer.fit(train_store.state_obs(), "limits")
     action_norm = normalizer.fit(train_store.actions, "limits")
-    policy = registry.make_policy(cfg.policy_name, cfg.policy, {"state": (int(train_store.state_obs().shape[1]),)}, store.action_dim)
+    obs_spec = {"state": (int(train_store.state_obs().shape[1]),)}
+    teacher = load_teacher(cfg, obs_spec, store.action_dim)
+    kwargs = {} if teacher is None else {"teacher_params": teacher}
+    policy = registry.make_policy(cfg.policy_name, cfg.policy, obs_spec, store.action_dim, **kwargs)
     dataset = data_lib.to_device(train_store, horizon=policy.horizon, n_obs_steps=policy.n_obs_steps)
     dataset = data_lib.normalize_dataset(dataset, obs_norm, action_norm)
     idx = jnp.asarray(obs_indices(env, tuple(keys)))
@@ -93,6 +96,30 @@ def prepare(cfg: config_lib.ExperimentConfig, run_dir: pathlib.Path):
         "obs_keys": list(keys),
     }
     return env, policy, dataset, (obs_norm, action_norm), planner, info
+
+
+def load_teacher(cfg: config_lib.ExperimentConfig, obs_spec, action_dim: int):
+    """EMA parameters (seed 0) of the teacher run a distilled method needs, or None for other methods."""
+    needed = registry.teacher_name(cfg.policy_name)
+    if needed is None:
+        if cfg.teacher_checkpoint:
+            raise ValueError(f"teacher_checkpoint is set but policy {cfg.policy_name!r} is not distilled")
+        return None
+    if not cfg.teacher_checkpoint:
+        raise ValueError(f"policy {cfg.policy_name!r} is distilled from a {needed!r} run: pass --teacher.checkpoint=PATH")
+    path = pathlib.Path(cfg.teacher_checkpoint)
+    _, meta = checkpoint.load(path)
+    tcfg = config_lib.from_dict(meta["config"])
+    if tcfg.policy_name != needed:
+        raise ValueError(f"{path} is a {tcfg.policy_name!r} run; {cfg.policy_name!r} needs a {needed!r} teacher")
+    if tcfg.task.name != cfg.task.name:
+        raise ValueError(f"{path} was trained on {tcfg.task.name!r}, not {cfg.task.name!r}")
+    teacher = registry.make_policy(tcfg.policy_name, tcfg.policy, obs_spec, action_dim)
+    template = {"state": train.init_states(teacher, tcfg.train, jax.random.PRNGKey(0))}
+    arrays, _ = checkpoint.load(path)
+    state = checkpoint.unflatten(template, {k: v for k, v in arrays.items() if k.startswith("state/")}, where=str(path))["state"]
+    log(f"teacher: {tcfg.policy_name} from {path} (step {meta['step']})")
+    return _seed_params(state, 0)
 
 
 def _seed_params(state: train.TrainState, s: int):
