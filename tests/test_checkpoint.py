@@ -48,15 +48,24 @@ def test_resume_is_bit_for_bit(straight, tmp_path):
 
 
 def test_two_seeds_in_one_program_equal_separate_runs():
-    # Few steps: the drifting field's sharp kernels amplify float reassociation (vmap batches the convs
-    # differently), so long runs agree statistically, not to float tolerance.
-    two = train.TrainConfig(**{**CFG.__dict__, "seeds": 2, "steps": 20, "steps_per_iter": 10})
-    one = train.TrainConfig(**{**CFG.__dict__, "steps": 20, "steps_per_iter": 10})
-    both = _run(train.init_states(POLICY, two, jax.random.PRNGKey(0)), cfg=two)
-    first = _run(train.init_states(POLICY, one, jax.random.PRNGKey(0)), cfg=one)
+    """The seeded program is jit(vmap(step)): seed 0 of a 2-seed run equals a separate 1-seed run.
+
+    Few steps: the drifting field's sharp kernels amplify float reassociation (vmap batches the convs
+    differently), so long runs agree statistically, not to float tolerance.
+    """
+    two = train.TrainConfig(**{**CFG.__dict__, "seeds": 2})
+    step = train.make_step(POLICY, CFG)
+    batches = [SAMPLER(None, jax.random.PRNGKey(100 + i)) for i in range(5)]
+    seeded = jax.jit(jax.vmap(step, in_axes=(0, None)))
+    single = jax.jit(step)
+    both = train.init_states(POLICY, two, jax.random.PRNGKey(0))
+    first = train.init_state(POLICY, CFG, jax.random.fold_in(jax.random.PRNGKey(0), 0))
+    for b in batches:
+        both, _ = seeded(both, b)
+        first, _ = single(first, b)
     for a, b in zip(jax.tree_util.tree_leaves(both.ema.params), jax.tree_util.tree_leaves(first.ema.params)):
-        np.testing.assert_allclose(np.asarray(a)[0], np.asarray(b)[0], rtol=1e-3, atol=1e-4)
-    # the second seed is a different run (its own key stream)
+        np.testing.assert_allclose(np.asarray(a)[0], np.asarray(b), rtol=1e-4, atol=1e-5)
+    # the second seed is a different run (its own parameters and key stream)
     diff = [float(jnp.abs(x[0] - x[1]).max()) for x in jax.tree_util.tree_leaves(both.params)]
     assert max(diff) > 0
 
