@@ -87,28 +87,22 @@ STATE_SECTIONS = ("task", "policy_name", "policy", "teacher_checkpoint", "train"
 
 def preset(name: str) -> ExperimentConfig:
     """Task presets. 'quickstart' is the README's small CPU job; the task names give paper-size runs."""
-    small_net = NetworkConfig(down_dims=(64, 128), embed_dim=64, n_groups=8)
+    # Sized for a 2-core CPU (a few minutes end to end); the task presets below are the paper's sizes.
+    small_net = NetworkConfig(down_dims=(32, 64), embed_dim=32, n_groups=8)
     if name == "quickstart":
         return ExperimentConfig(
             task=TaskConfig(name="cup_place", num_demos=64),
             policy=SECDConfig(variant="D", num_candidates=8, network=small_net),
-            train=TrainConfig(steps=3000, batch_size=64, steps_per_iter=100, lr=1e-3, warmup=100),
+            train=TrainConfig(steps=1500, batch_size=32, steps_per_iter=100, lr=1e-3, warmup=100),
             eval=EvalConfig(num_episodes=64),
-            run=RunConfig(out_dir="runs/quickstart", eval_every=10, checkpoint_every=10, videos=2),
+            run=RunConfig(out_dir="runs/quickstart", eval_every=5, checkpoint_every=5, videos=2),
         )
-    if name == "cup_place":
+    if name in ("cup_place", "conveyor_cup"):  # the paper's simulation settings (SECD.md section 8)
         return ExperimentConfig(
-            task=TaskConfig(name="cup_place", num_demos=200),
+            task=TaskConfig(name=name, num_demos=200),
             train=TrainConfig(steps=100_000, batch_size=100, steps_per_iter=500),
             eval=EvalConfig(num_episodes=100),
-            run=RunConfig(out_dir="runs/cup_place", eval_every=20, checkpoint_every=20),
-        )
-    if name == "conveyor_cup":
-        return ExperimentConfig(
-            task=TaskConfig(name="conveyor_cup", num_demos=200),
-            train=TrainConfig(steps=100_000, batch_size=100, steps_per_iter=500),
-            eval=EvalConfig(num_episodes=100),
-            run=RunConfig(out_dir="runs/conveyor_cup", eval_every=20, checkpoint_every=20),
+            run=RunConfig(out_dir=f"runs/{name}", eval_every=20, checkpoint_every=20),
         )
     raise ValueError(f"unknown preset {name!r}; presets: quickstart, cup_place, conveyor_cup")
 
