@@ -118,8 +118,8 @@ def test_mismatched_checkpoint_is_refused(tmp_path):
 
 def test_config_differences_and_overrides():
     cfg = config_lib.preset("quickstart")
-    new = config_lib.apply_overrides(cfg, ["policy.variant=B", "train.seeds=3", "policy.network.down_dims=[32, 64]", "run.eval_every=5"])
-    assert new.policy.variant == "B" and new.train.seeds == 3 and new.policy.network.down_dims == (32, 64)
+    new = config_lib.apply_overrides(cfg, ["policy.variant=B", "train.seeds=3", "policy.network.down_dims=[16, 32]", "run.eval_every=5"])
+    assert new.policy.variant == "B" and new.train.seeds == 3 and new.policy.network.down_dims == (16, 32)
     a, b = config_lib.to_dict(cfg), config_lib.to_dict(new)
     diffs = checkpoint.config_differences({k: a[k] for k in config_lib.STATE_SECTIONS}, {k: b[k] for k in config_lib.STATE_SECTIONS})
     assert set(diffs) == {"policy.variant", "train.seeds", "policy.network.down_dims"}  # run.* does not matter
