@@ -77,7 +77,7 @@ def _print_results(results: dict, run_dir: pathlib.Path) -> None:
 def cmd_eval(argv: list[str]) -> int:
     import jax
 
-    from secd_jax import checkpoint, config as config_lib, evaluate, experiment, train
+    from secd_jax import checkpoint, config as config_lib, evaluate, experiment
 
     p = argparse.ArgumentParser(prog="secd eval", description="Closed-loop evaluation of a checkpoint's EMA policy.")
     p.add_argument("--checkpoint", required=True, help="ckpt_*.npz or best.npz of a run directory")
@@ -85,20 +85,17 @@ def cmd_eval(argv: list[str]) -> int:
     p.add_argument("--json", help="write the summary here")
     args, rest = p.parse_known_args(argv)
     path = pathlib.Path(args.checkpoint)
-    _, meta = checkpoint.load(path)
+    arrays, meta = checkpoint.load(path)
     cfg = config_lib.from_dict(meta["config"])
     overrides = _split_overrides(rest)
     bad = [o for o in overrides if not o.startswith("eval.")]
     if bad:
         raise SystemExit(f"secd eval: only eval.* settings can change for a trained checkpoint; got {bad}")
     cfg = config_lib.apply_overrides(cfg, overrides)
-    env, policy, _, _, planner, _ = experiment.prepare(cfg, path.parent)
-    template = {"state": train.init_states(policy, cfg.train, jax.random.PRNGKey(0)), "normalizers": None}
-    arrays, _ = checkpoint.load(path)
-    state = checkpoint.unflatten({"state": template["state"]}, {k: v for k, v in arrays.items() if k.startswith("state/")},
-                                 where=str(path))["state"]
     if not 0 <= args.seed_index < cfg.train.seeds:
         raise SystemExit(f"secd eval: --seed-index must lie in [0, {cfg.train.seeds - 1}]")
+    env, policy, _, _, planner, _ = experiment.prepare(cfg, path.parent)
+    state = experiment.restore_state(arrays, policy, cfg.train, where=str(path))
     params = jax.tree.map(lambda x: x[args.seed_index], state.ema.params)
     rollout = evaluate.make_rollout(env, planner, cfg.eval)
     summary = evaluate.summarize(rollout(params, evaluate.episode_keys(cfg.eval)))

@@ -108,18 +108,23 @@ def load_teacher(cfg: config_lib.ExperimentConfig, obs_spec, action_dim: int):
     if not cfg.teacher_checkpoint:
         raise ValueError(f"policy {cfg.policy_name!r} is distilled from a {needed!r} run: pass --teacher.checkpoint=PATH")
     path = pathlib.Path(cfg.teacher_checkpoint)
-    _, meta = checkpoint.load(path)
+    arrays, meta = checkpoint.load(path)
     tcfg = config_lib.from_dict(meta["config"])
     if tcfg.policy_name != needed:
         raise ValueError(f"{path} is a {tcfg.policy_name!r} run; {cfg.policy_name!r} needs a {needed!r} teacher")
     if tcfg.task.name != cfg.task.name:
         raise ValueError(f"{path} was trained on {tcfg.task.name!r}, not {cfg.task.name!r}")
     teacher = registry.make_policy(tcfg.policy_name, tcfg.policy, obs_spec, action_dim)
-    template = {"state": train.init_states(teacher, tcfg.train, jax.random.PRNGKey(0))}
-    arrays, _ = checkpoint.load(path)
-    state = checkpoint.unflatten(template, {k: v for k, v in arrays.items() if k.startswith("state/")}, where=str(path))["state"]
+    state = restore_state(arrays, teacher, tcfg.train, where=str(path))
     log(f"teacher: {tcfg.policy_name} from {path} (step {meta['step']})")
     return _seed_params(state, 0)
+
+
+def restore_state(arrays, policy, train_cfg, *, where: str) -> train.TrainState:
+    """The TrainState stored in a checkpoint's arrays (as returned by `checkpoint.load(path)`)."""
+    shapes = jax.eval_shape(lambda: train.init_states(policy, train_cfg, jax.random.PRNGKey(0)))
+    state_arrays = {k: v for k, v in arrays.items() if k.startswith("state/")}
+    return checkpoint.unflatten({"state": shapes}, state_arrays, where=where)["state"]
 
 
 def _seed_params(state: train.TrainState, s: int):
@@ -139,7 +144,7 @@ def run(cfg: config_lib.ExperimentConfig) -> dict[str, Any]:
             f"or choose another run.out_dir. Nothing was overwritten."
         )
     if previous is not None:
-        _, meta = checkpoint.load(previous)
+        previous_arrays, meta = checkpoint.load(previous)
         diffs = checkpoint.config_differences({k: meta["config"].get(k) for k in config_lib.STATE_SECTIONS}, state_cfg)
         if diffs:
             raise ValueError(f"cannot resume {run_dir}: the config changed in {diffs}; these settings shape the trained state")
@@ -152,11 +157,11 @@ def run(cfg: config_lib.ExperimentConfig) -> dict[str, Any]:
 
     tcfg = cfg.train
     sampler = lambda data, key: data_lib.sample_batch(data, key, tcfg.batch_size, max_offset=tcfg.max_offset)
-    state = train.init_states(policy, tcfg, jax.random.PRNGKey(cfg.run.seed))
     history: list[list[dict]] = [[] for _ in range(tcfg.seeds)]
-    if previous is not None:
-        tree, meta = checkpoint.load(previous, template={"state": state})
-        state = tree["state"]
+    if previous is None:
+        state = train.init_states(policy, tcfg, jax.random.PRNGKey(cfg.run.seed))
+    else:
+        state = restore_state(previous_arrays, policy, tcfg, where=str(previous))
         history = meta["metrics"].get("eval_history", history)
         log(f"resumed from {previous.name} at step {meta['step']}")
 

@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from secd_jax import _validate as V
+from secd_jax import curve
 from secd_jax.nn import encoders, layers, unet
 
 ObsSpec = Mapping[str, tuple[int, ...]]
@@ -126,7 +127,7 @@ def check_horizon(name: str, horizon: int, num_levels: int) -> int:
 
 def validate_obs(encoder_cfg: encoders.EncoderConfig, obs: Any) -> int:
     """Shape / dtype / finiteness checks on concrete observations; returns the batch size."""
-    return encoders._check_obs(encoder_cfg, encoders._as_dict(encoder_cfg, obs))
+    return encoders.check_obs(encoder_cfg, obs)
 
 
 def validate_actions(actions: Any, horizon: int, action_dim: int) -> None:
@@ -144,8 +145,6 @@ def zero_linear(in_features: int, out_features: int, dtype=jnp.float32) -> dict:
 
 def resample_time(values: jax.Array, length: int) -> jax.Array:
     """Linear resampling along axis -2: `[..., T, C]` -> `[..., length, C]` (endpoints kept)."""
-    from secd_jax import curve
-
     if values.shape[-2] == length:
         return values
     return curve.evaluate_unchecked(values, curve.uniform_samples(length, values.dtype))
