@@ -114,6 +114,29 @@ class Env:
         return f"{type(self).__name__}({self.config})"
 
 
+class GripperTaskConfig:
+    """Checks and derived values shared by every floating-gripper task config (a field-less mixin)."""
+
+    def check_gripper_task(self) -> None:
+        """episode_length, ctrl_dt / sim_dt (an integer ratio), action_scale, workspace box, home pose."""
+        from secd_jax import _validate as V
+
+        V.check_int("episode_length", self.episode_length, min_value=1)
+        V.check_float("ctrl_dt", self.ctrl_dt, low=0.0, low_inclusive=False, high=1.0)
+        V.check_float("sim_dt", self.sim_dt, low=0.0, low_inclusive=False, high=self.ctrl_dt)
+        ratio = self.ctrl_dt / self.sim_dt
+        if abs(ratio - round(ratio)) > 1e-6:
+            raise ValueError(f"ctrl_dt must be an integer multiple of sim_dt; got {self.ctrl_dt} / {self.sim_dt}")
+        V.check_float("action_scale", self.action_scale, low=0.0, low_inclusive=False, high=0.2)
+        for name in ("workspace_lo", "workspace_hi", "gripper_home"):
+            if len(getattr(self, name)) != 3:
+                raise ValueError(f"{name} must have 3 entries (x, y, z); got {getattr(self, name)!r}")
+
+    @property
+    def n_substeps(self) -> int:
+        return int(round(self.ctrl_dt / self.sim_dt))
+
+
 def nan_guard(qpos: jax.Array, qvel: jax.Array) -> jax.Array:
     """True where the world has blown up (any NaN/inf in qpos or qvel)."""
     return ~(jnp.all(jnp.isfinite(qpos)) & jnp.all(jnp.isfinite(qvel)))

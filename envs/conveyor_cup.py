@@ -48,7 +48,7 @@ import numpy as np
 from mujoco import mjx
 
 from envs import assets, gripper
-from envs.base import Env, State, as_raw_key, nan_guard
+from envs.base import Env, GripperTaskConfig, State, as_raw_key, nan_guard
 from secd_jax import _validate as V
 
 BELT_TAU = 0.02  # s, regularisation of the emulated surface friction (cups reach belt speed in ~50 ms)
@@ -58,7 +58,7 @@ TOUCH_EPS = 0.002  # a cup whose lowest point is below this height touches the f
 
 
 @dataclasses.dataclass(frozen=True)
-class ConveyorCupConfig:
+class ConveyorCupConfig(GripperTaskConfig):
     belt_speed: float = 16.0 / 60.0  # m/s (16 m/min)
     pair_prob: float = 0.5  # probability that the further cup slots follow as a closely spaced group
     gap_min: float = 0.11  # m, centre-to-centre gap between consecutive cups of a pair
@@ -82,23 +82,10 @@ class ConveyorCupConfig:
         V.check_float("gap_min", self.gap_min, low=2 * assets.CUP_RADIUS, high=1.0)
         V.check_float("gap_max", self.gap_max, low=self.gap_min, high=1.0)
         V.check_int("n_cups", self.n_cups, min_value=1, max_value=3)
-        V.check_int("episode_length", self.episode_length, min_value=1)
-        V.check_float("ctrl_dt", self.ctrl_dt, low=0.0, low_inclusive=False, high=1.0)
-        V.check_float("sim_dt", self.sim_dt, low=0.0, low_inclusive=False, high=self.ctrl_dt)
-        ratio = self.ctrl_dt / self.sim_dt
-        if abs(ratio - round(ratio)) > 1e-6:
-            raise ValueError(f"ctrl_dt must be an integer multiple of sim_dt; got {self.ctrl_dt} / {self.sim_dt}")
-        V.check_float("action_scale", self.action_scale, low=0.0, low_inclusive=False, high=0.2)
+        self.check_gripper_task()
         V.check_float("spawn_x", self.spawn_x, low=-0.8, high=0.0)
         V.check_float("spawn_jitter", self.spawn_jitter, low=0.0, high=0.2)
         V.check_float("x_fail", self.x_fail, low=0.2, high=assets.BELT_X[1])
-        for name in ("workspace_lo", "workspace_hi", "gripper_home"):
-            if len(getattr(self, name)) != 3:
-                raise ValueError(f"{name} must have 3 entries (x, y, z); got {getattr(self, name)!r}")
-
-    @property
-    def n_substeps(self) -> int:
-        return int(round(self.ctrl_dt / self.sim_dt))
 
 
 def default_config() -> ConveyorCupConfig:

@@ -31,12 +31,12 @@ import mujoco
 from mujoco import mjx
 
 from envs import assets, gripper
-from envs.base import Env, State, as_raw_key, nan_guard
+from envs.base import Env, GripperTaskConfig, State, as_raw_key, nan_guard
 from secd_jax import _validate as V
 
 
 @dataclasses.dataclass(frozen=True)
-class CupPlaceConfig:
+class CupPlaceConfig(GripperTaskConfig):
     episode_length: int = 120  # control steps (6 s at 20 Hz)
     ctrl_dt: float = 0.05
     sim_dt: float = 0.005
@@ -49,25 +49,12 @@ class CupPlaceConfig:
     gripper_home: tuple = (0.04, 0.0, 0.2)
 
     def __post_init__(self):
-        V.check_int("episode_length", self.episode_length, min_value=1)
-        V.check_float("ctrl_dt", self.ctrl_dt, low=0.0, low_inclusive=False, high=1.0)
-        V.check_float("sim_dt", self.sim_dt, low=0.0, low_inclusive=False, high=self.ctrl_dt)
-        ratio = self.ctrl_dt / self.sim_dt
-        if abs(ratio - round(ratio)) > 1e-6:
-            raise ValueError(f"ctrl_dt must be an integer multiple of sim_dt; got {self.ctrl_dt} / {self.sim_dt}")
-        V.check_float("action_scale", self.action_scale, low=0.0, low_inclusive=False, high=0.2)
+        self.check_gripper_task()
         V.check_float("success_radius", self.success_radius, low=0.0, low_inclusive=False, high=0.1)
         for name in ("cup_region", "coaster_region"):
             r = getattr(self, name)
             if len(r) != 4 or not (r[0] <= r[1] and r[2] <= r[3]):
                 raise ValueError(f"{name} must be (x_lo, x_hi, y_lo, y_hi) with lo <= hi; got {r!r}")
-        for name in ("workspace_lo", "workspace_hi", "gripper_home"):
-            if len(getattr(self, name)) != 3:
-                raise ValueError(f"{name} must have 3 entries (x, y, z); got {getattr(self, name)!r}")
-
-    @property
-    def n_substeps(self) -> int:
-        return int(round(self.ctrl_dt / self.sim_dt))
 
 
 def default_config() -> CupPlaceConfig:
