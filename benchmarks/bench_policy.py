@@ -2,39 +2,83 @@
 
     PYTHONPATH=. python benchmarks/bench_policy.py [--quick]      # JSON to stdout and results/policy_<platform>.json
 
-JAX (this project): full-size SECD-D (widths 256/512/1024, kernel 5, Da 10, G 46 = 2 x 23 obs dims)
-  - parameter count
-  - `sample` at batch 1 (one latent, one network evaluation, decode), median of 200 jitted calls, for
-    float32 and bfloat16 compute and both convolution implementations
-  - one full training step, B = 100 observations x K = 8 candidates (forward + backward + AdamW + EMA),
-    float32 and bfloat16: ms and samples/s
-PyTorch (reference, benchmarks/torch_unet.py = DP's ConditionalUnet1D, checked against the golden file):
-  - forward at batch 1, eager and captured in a CUDA graph
-  - a training step on 800 samples (forward + MSE backward + torch.optim.AdamW), eager float32 and
-    bfloat16 autocast
+JAX (this project): full-size SECD-D (widths 256/512/1024, kernel 5, Da 10, G 46 = 2 x 23 obs dims), in
+one child process per XLA flag set (XLA reads XLA_FLAGS once per process):
+  - `sample` at batch 1 (one latent, one network evaluation, decode): median latency of `--n-sample`
+    jitted calls, each waited for; also the pipelined time per call (100 calls queued, one wait), which
+    is the device time when the host keeps ahead of the GPU
+  - one full training step, B = 100 observations x K = 8 candidates (forward + backward + AdamW + EMA):
+    median ms and samples/s
+  - for every variant the kernel-launching instructions of the compiled (optimised) HLO, and for the
+    variants named by --profile a jax.profiler trace: GPU kernels per call, GPU busy time, top kernels
+Variant names: {float32|bfloat16}/{xla|im2col}[/split][/bf16params]
+  xla|im2col   UNetConfig.conv_impl (same numbers)
+  split        UNetConfig.split_skip: no skip concatenation in the up path (weight slices; same numbers)
+  bf16params   training only: parameters, AdamW moments and EMA STORED in bfloat16 (no float32 master
+               copy: different optimiser numerics, a speed probe, not a recommended setting)
+Every variant uses fuse_film (one matrix product for all FiLM projections; same numbers).
+PyTorch (reference, benchmarks/torch_unet.py = DP's ConditionalUnet1D, checked against the golden file),
+in its own child process: forward at batch 1 (eager and CUDA graph), a training step on 800 samples
+(forward + MSE backward + torch.optim.AdamW), eager float32 and bfloat16 autocast.
 Ratios are computed from numbers of the same run on the same card.
+
+Flag sets (--flag-sets, names from FLAG_SETS): each is first probed in a tiny child (an unknown flag makes
+XLA abort) and skipped with the probe's error if it does not start. Every set also gets
+--xla_gpu_per_fusion_autotune_cache_dir (if the probe accepts it) so later children reuse the GEMM
+autotuning of earlier ones (compile time only; the chosen kernels are the same).
 """
 
 from __future__ import annotations
 
 import argparse
+import collections
+import gzip
 import json
+import os
 import pathlib
+import re
 import statistics
+import subprocess
 import sys
+import tempfile
 import time
 import traceback
 
-import jax
-import jax.numpy as jnp
-import numpy as np
-
-sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
-
-from secd_jax import train  # noqa: E402
-from secd_jax.policies import NetworkConfig, SECDConfig, secd  # noqa: E402
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
 
 OBS_DIM, ACTION_DIM, H = 23, 10, 16
+
+# XLA_FLAGS per set. XLA's GPU defaults (debug_options_flags.cc) already enable command buffers (CUDA
+# graphs) for FUSION, CUBLAS, CUBLASLT, CUSTOM_CALL and CUDNN with xla_gpu_graph_min_graph_size=5.
+FLAG_SETS = {
+    "default": "",
+    "no_cmdbuf": "--xla_gpu_enable_command_buffer=",
+    "cmdbuf_min1": "--xla_gpu_graph_min_graph_size=1",
+    "cmdbuf_all_min1": "--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,"
+                       "DYNAMIC_SLICE_FUSION --xla_gpu_graph_min_graph_size=1",
+    "triton_gemm_any": "--xla_gpu_triton_gemm_any=true",
+    "cublaslt": "--xla_gpu_enable_cublaslt=true",
+}
+AUTOTUNE_CACHE_FLAG = "--xla_gpu_per_fusion_autotune_cache_dir={}"
+
+DEFAULT_PLAN = {
+    "default": {
+        "sample": ["float32/xla", "float32/im2col", "bfloat16/xla", "bfloat16/im2col", "float32/im2col/split",
+                   "bfloat16/im2col/split"],
+        "train": ["float32/xla", "float32/im2col", "bfloat16/im2col", "bfloat16/im2col/split",
+                  "bfloat16/im2col/bf16params"],
+        "profile": ["sample:bfloat16/im2col", "train:bfloat16/im2col", "train:float32/xla"],
+    },
+    "cmdbuf_min1": {"sample": ["float32/im2col", "bfloat16/im2col"], "train": ["float32/im2col", "bfloat16/im2col"]},
+    "no_cmdbuf": {"sample": ["float32/im2col", "bfloat16/im2col"], "train": []},
+    "triton_gemm_any": {"sample": ["bfloat16/im2col"], "train": ["bfloat16/im2col"]},
+}
+QUICK_PLAN = {
+    "default": {"sample": ["float32/xla", "float32/im2col/split"], "train": ["float32/im2col/bf16params"],
+                "profile": ["sample:float32/xla"]},
+    "no_cmdbuf": {"sample": ["float32/im2col"], "train": []},
+}
 
 
 def _median_ms(fn, n, warmup=10):
@@ -48,66 +92,221 @@ def _median_ms(fn, n, warmup=10):
     return statistics.median(times)
 
 
-def jax_section(quick: bool) -> dict:
-    out = {"device": str(jax.devices()[0]), "jax": jax.__version__}
+# ----------------------------------------------------------------------------------------- HLO / profile
+_FREE_OPS = {"parameter", "constant", "get-tuple-element", "tuple", "bitcast", "after-all", "opt-barrier",
+             "partition-id", "replica-id", "add-dependency"}
+
+
+def hlo_kernel_stats(text: str) -> dict:
+    """Instructions of the optimised module's ENTRY computation that launch work (fusions, library
+    calls, copies, ...), by opcode; bitcasts, tuples and parameters are free and not counted."""
+    lines = text.splitlines()
+    try:
+        start = next(i for i, l in enumerate(lines) if l.startswith("ENTRY"))
+    except StopIteration:
+        return {"error": "no ENTRY computation"}
+    ops = collections.Counter()
+    kinds = collections.Counter()
+    targets = collections.Counter()
+    for line in lines[start + 1:]:
+        if line.startswith("}"):
+            break
+        if " = " not in line:
+            continue
+        rhs = line.split(" = ", 1)[1].lstrip()
+        if rhs.startswith("("):  # tuple shape: skip the balanced parentheses
+            depth = 0
+            for j, ch in enumerate(rhs):
+                depth += ch == "("
+                depth -= ch == ")"
+                if depth == 0:
+                    rhs = rhs[j + 1:]
+                    break
+        else:
+            rhs = rhs.split(" ", 1)[1] if " " in rhs else ""
+        m = re.match(r"\s*([a-z][a-z0-9\-]*)\(", rhs)
+        if not m or m.group(1) in _FREE_OPS:
+            continue
+        op = m.group(1)
+        ops[op] += 1
+        if op == "fusion":
+            k = re.search(r"kind=(k\w+)", rhs)
+            kind = k.group(1) if k else "?"
+            if '"__triton_gemm"' in rhs or "__triton" in rhs:
+                kind += "/triton"
+            elif "__cublas" in rhs or "__cudnn" in rhs:
+                kind += "/library"
+            kinds[kind] += 1
+        elif op == "custom-call":
+            t = re.search(r'custom_call_target="([^"]+)"', rhs)
+            targets[t.group(1) if t else "?"] += 1
+    return {"launching_instructions": sum(ops.values()), "by_opcode": dict(ops), "fusion_kinds": dict(kinds),
+            "custom_call_targets": dict(targets)}
+
+
+def profile_calls(fn, n: int, trace_dir: str) -> dict:
+    """jax.profiler trace of `n` calls of fn (each waited for); GPU kernels per call, busy time, top kernels.
+
+    Note: XLA does not use command buffers (CUDA graphs) while the profiler is active by default, so the
+    kernel count is the un-graphed one; per-kernel durations are what the GPU spends."""
+    import jax
+
+    fn()
+    with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
+        for _ in range(n):
+            fn()
+    paths = sorted(pathlib.Path(trace_dir).rglob("perfetto_trace.json.gz"), key=os.path.getmtime)
+    if not paths:
+        return {"error": f"no perfetto trace under {trace_dir}"}
+    ev = json.load(gzip.open(paths[-1]))["traceEvents"]
+    pname = {e["pid"]: e["args"]["name"] for e in ev if e.get("ph") == "M" and e.get("name") == "process_name"}
+    gpu = {pid for pid, nm in pname.items() if "GPU" in nm or "gpu" in nm or "device:" in nm.lower()}
+    kern = [e for e in ev if e.get("ph") == "X" and e.get("pid") in gpu]
+    by = collections.defaultdict(lambda: [0, 0.0])
+    for e in kern:
+        by[e["name"]][0] += 1
+        by[e["name"]][1] += float(e.get("dur", 0.0))
+    busy = sum(float(e.get("dur", 0.0)) for e in kern)
+    top = sorted(by.items(), key=lambda kv: -kv[1][1])[:15]
+    return {
+        "calls": n,
+        "gpu_processes": sorted(pname[p] for p in gpu),
+        "gpu_events_per_call": len(kern) / n,
+        "gpu_busy_us_per_call": busy / n,
+        "top_kernels": [{"name": k[:120], "count_per_call": c / n, "us_per_call": d / n} for k, (c, d) in top],
+        "example_event": {k: v for k, v in kern[0].items() if k != "args"} | {"args": kern[0].get("args")} if kern else None,
+    }
+
+
+# ------------------------------------------------------------------------------------------- JAX child
+def _parse_variant(name: str) -> dict:
+    parts = name.split("/")
+    if len(parts) < 2 or parts[0] not in ("float32", "bfloat16") or parts[1] not in ("xla", "im2col"):
+        raise ValueError(f"variant {name!r}: expected {{float32|bfloat16}}/{{xla|im2col}}[/split][/bf16params]")
+    extra = set(parts[2:])
+    bad = extra - {"split", "bf16params"}
+    if bad:
+        raise ValueError(f"variant {name!r}: unknown options {sorted(bad)}")
+    return {"dtype": parts[0], "impl": parts[1], "split": "split" in extra, "bf16params": "bf16params" in extra}
+
+
+def _policy(v: dict, widths: tuple[int, ...]):
+    from secd_jax.policies import NetworkConfig, SECDConfig, secd
+
+    net = NetworkConfig(down_dims=widths, compute_dtype=None if v["dtype"] == "float32" else v["dtype"],
+                        conv_impl=v["impl"], fuse_film=True, split_skip=v["split"])
+    return secd.make(SECDConfig(variant="D", network=net), {"state": (OBS_DIM,)}, ACTION_DIM)
+
+
+def jax_child(plan: dict, quick: bool, trace_root: str, widths: tuple[int, ...]) -> dict:
+    import jax
+    import jax.numpy as jnp
+
+    from secd_jax import train
+
+    out = {"device": str(jax.devices()[0]), "device_kind": jax.devices()[0].device_kind, "jax": jax.__version__,
+           "xla_flags": os.environ.get("XLA_FLAGS", ""), "down_dims": list(widths)}
     key = jax.random.PRNGKey(0)
     obs1 = jax.random.normal(key, (1, 2, OBS_DIM))
-    n_lat = 50 if quick else 200
-    variants = [("float32", "xla", False), ("float32", "im2col", False), ("bfloat16", "xla", True), ("bfloat16", "im2col", True)]
-    if quick:
-        variants = variants[:1] + variants[2:3]
-    out["sample_batch1_ms"] = {}
-    for dtype, impl, fuse in variants:
-        name = f"{dtype}/{impl}{'/fused_film' if fuse else ''}"
+    n_lat = 50 if quick else 300
+    profiles = set(plan.get("profile", []))
+    out["sample_batch1"] = {}
+    for name in plan.get("sample", []):
         try:
-            net = NetworkConfig(compute_dtype=None if dtype == "float32" else dtype, conv_impl=impl, fuse_film=fuse)
-            pol = secd.make(SECDConfig(variant="D", network=net), {"state": (OBS_DIM,)}, ACTION_DIM)
+            v = _parse_variant(name)
+            pol = _policy(v, widths)
             params = jax.jit(pol.init)(key)
-            if "parameters" not in out:
-                out["parameters"] = pol.param_count(params)
-            if dtype == "bfloat16":  # pre-cast the network weights once: no per-call weight conversion
+            out.setdefault("parameters", pol.param_count(params))
+            if v["dtype"] == "bfloat16":  # pre-cast the network weights once: no per-call weight conversion
                 params = dict(params, unet=jax.tree.map(lambda x: x.astype(jnp.bfloat16), params["unet"]))
             fn = jax.jit(pol.sample_fn)
             t0 = time.perf_counter()
-            jax.block_until_ready(fn(params, obs1, key))
+            compiled = fn.lower(params, obs1, key).compile()
             compile_s = time.perf_counter() - t0
-            ms = _median_ms(lambda: jax.block_until_ready(fn(params, obs1, key)), n_lat)
-            out["sample_batch1_ms"][name] = {"median_ms": ms, "compile_s": compile_s}
-            print(f"sample {name}: {ms:.3f} ms", file=sys.stderr, flush=True)
+            jax.block_until_ready(fn(params, obs1, key))
+            call = lambda: jax.block_until_ready(fn(params, obs1, key))  # noqa: E731
+            ms = _median_ms(call, n_lat)
+            ms2 = _median_ms(call, n_lat)  # the same version twice: the spread says what is noise
+            outs = [fn(params, obs1, key) for _ in range(10)]
+            jax.block_until_ready(outs)
+            t0 = time.perf_counter()
+            outs = [fn(params, obs1, key) for _ in range(100)]
+            jax.block_until_ready(outs)
+            pipelined = (time.perf_counter() - t0) * 10.0
+            del outs
+            r = {"median_ms": min(ms, ms2), "median_ms_runs": [ms, ms2], "pipelined_ms_per_call": pipelined,
+                 "compile_s": compile_s, "hlo": hlo_kernel_stats(compiled.as_text())}
+            if f"sample:{name}" in profiles:
+                try:
+                    r["profile"] = profile_calls(call, 20, os.path.join(trace_root, "s_" + name.replace("/", "_")))
+                except Exception as exc:  # a missing CUPTI must not cost the timings
+                    r["profile"] = {"error": f"{type(exc).__name__}: {exc}"[:500]}
+            out["sample_batch1"][name] = r
+            print(f"sample {name}: {r['median_ms']:.3f} ms (pipelined {pipelined:.3f}), "
+                  f"{r['hlo'].get('launching_instructions')} launching HLO ops", file=sys.stderr, flush=True)
         except Exception as exc:  # keep the other numbers
-            out["sample_batch1_ms"][name] = {"error": f"{type(exc).__name__}: {exc}"}
+            out["sample_batch1"][name] = {"error": f"{type(exc).__name__}: {exc}"[:1000]}
+            print(f"sample {name}: {out['sample_batch1'][name]['error']}", file=sys.stderr, flush=True)
     out["train_step"] = {}
     batch = {
         "obs": jax.random.normal(key, (100, 2, OBS_DIM)),
         "actions": jnp.clip(jax.random.normal(key, (100, H, ACTION_DIM)) * 0.3, -1, 1),
     }
     tcfg = train.TrainConfig(steps=100_000, batch_size=100)
-    for dtype, impl in (("float32", "xla"), ("bfloat16", "xla"), ("bfloat16", "im2col")):
-        name = f"{dtype}/{impl}"
+    for name in plan.get("train", []):
         try:
-            net = NetworkConfig(compute_dtype=None if dtype == "float32" else dtype, conv_impl=impl, fuse_film=True)
-            pol = secd.make(SECDConfig(variant="D", network=net), {"state": (OBS_DIM,)}, ACTION_DIM)
+            v = _parse_variant(name)
+            pol = _policy(v, widths)
             state = train.init_state(pol, tcfg, key)
-            step = jax.jit(train.make_step(pol, tcfg), donate_argnums=(0,))
+            base_step = train.make_step(pol, tcfg)
+            if v["bf16params"]:
+                cast = lambda t: jax.tree.map(  # noqa: E731
+                    lambda x: x.astype(jnp.bfloat16) if jnp.issubdtype(x.dtype, jnp.floating) else x, t)
+                state = state._replace(params=cast(state.params), opt=cast(state.opt), ema=cast(state.ema))
+
+                def step_fn(s, b):
+                    # keep the stored dtypes (the update fuses the final convert)
+                    new, m = base_step(s, b)
+                    return jax.tree.map(lambda a, ref: a.astype(ref.dtype), new, s), m
+            else:
+                step_fn = base_step
+            step = jax.jit(step_fn, donate_argnums=(0,))
             t0 = time.perf_counter()
+            compiled = step.lower(state, batch).compile()
+            compile_s = time.perf_counter() - t0
+            hlo = hlo_kernel_stats(compiled.as_text())
+            del compiled
             state, m = step(state, batch)
             jax.block_until_ready(state)
-            compile_s = time.perf_counter() - t0
             holder = [state]
 
             def run():
                 holder[0], _ = step(holder[0], batch)
                 jax.block_until_ready(holder[0].step)
 
-            ms = _median_ms(run, 20 if quick else 50, warmup=5)
-            out["train_step"][name] = {"ms": ms, "samples_per_s": 800 / (ms / 1e3), "compile_s": compile_s}
-            print(f"train {name}: {ms:.2f} ms", file=sys.stderr, flush=True)
+            n_tr = 20 if quick else 50
+            ms = _median_ms(run, n_tr, warmup=5)
+            ms2 = _median_ms(run, n_tr, warmup=0)
+            best = min(ms, ms2)
+            r = {"ms": best, "ms_runs": [ms, ms2], "samples_per_s": 800 / (best / 1e3), "compile_s": compile_s,
+                 "loss_finite": bool(jnp.isfinite(m["loss"])), "hlo": hlo}
+            if f"train:{name}" in profiles:
+                try:
+                    r["profile"] = profile_calls(run, 5, os.path.join(trace_root, "t_" + name.replace("/", "_")))
+                except Exception as exc:
+                    r["profile"] = {"error": f"{type(exc).__name__}: {exc}"[:500]}
+            out["train_step"][name] = r
+            del holder, state
+            print(f"train {name}: {best:.2f} ms, {hlo.get('launching_instructions')} launching HLO ops",
+                  file=sys.stderr, flush=True)
         except Exception as exc:
-            out["train_step"][name] = {"error": f"{type(exc).__name__}: {exc}"}
+            out["train_step"][name] = {"error": f"{type(exc).__name__}: {exc}"[:1000]}
+            print(f"train {name}: {out['train_step'][name]['error']}", file=sys.stderr, flush=True)
     return out
 
 
-def torch_section(quick: bool) -> dict:
+# ----------------------------------------------------------------------------------------- torch child
+def torch_child(quick: bool) -> dict:
     try:
         import torch
     except ImportError:
@@ -117,7 +316,8 @@ def torch_section(quick: bool) -> dict:
     if not torch.cuda.is_available():
         return {"error": "no CUDA device for torch"}
     dev = torch.device("cuda")
-    out = {"torch": torch.__version__}
+    out = {"torch": torch.__version__, "device": torch.cuda.get_device_name(0),
+           "allow_tf32": {"matmul": torch.backends.cuda.matmul.allow_tf32, "cudnn": torch.backends.cudnn.allow_tf32}}
     model = torch_unet.ConditionalUnet1D(
         input_dim=ACTION_DIM, global_cond_dim=2 * OBS_DIM, diffusion_step_embed_dim=256, down_dims=(256, 512, 1024),
         kernel_size=5, n_groups=8, cond_predict_scale=True,
@@ -126,7 +326,7 @@ def torch_section(quick: bool) -> dict:
     x = torch.randn(1, H, ACTION_DIM, device=dev)
     t = torch.zeros(1, device=dev)
     c = torch.randn(1, 2 * OBS_DIM, device=dev)
-    n = 50 if quick else 200
+    n = 50 if quick else 300
     with torch.no_grad():
         sync = torch.cuda.synchronize
         out["forward_batch1_eager_ms"] = _median_ms(lambda: (model(x, t, c), sync()), n)
@@ -138,7 +338,7 @@ def torch_section(quick: bool) -> dict:
                 model(x, t, c)
         torch.cuda.current_stream().wait_stream(s)
         with torch.cuda.graph(g):
-            static_out = model(x, t, c)
+            model(x, t, c)
         out["forward_batch1_cuda_graph_ms"] = _median_ms(lambda: (g.replay(), sync()), n)
     xb = torch.randn(800, H, ACTION_DIM, device=dev)
     tb = torch.zeros(800, device=dev)
@@ -154,41 +354,165 @@ def torch_section(quick: bool) -> dict:
         opt.step()
         torch.cuda.synchronize()
 
-    out["train_step_800_eager_float32_ms"] = _median_ms(lambda: step(False), 20 if quick else 50, warmup=5)
-    out["train_step_800_eager_bf16_autocast_ms"] = _median_ms(lambda: step(True), 20 if quick else 50, warmup=5)
+    nt = 20 if quick else 50
+    out["train_step_800_eager_float32_ms"] = _median_ms(lambda: step(False), nt, warmup=5)
+    out["train_step_800_eager_bf16_autocast_ms"] = _median_ms(lambda: step(True), nt, warmup=5)
+    out["train_step_800_eager_float32_ms_rerun"] = _median_ms(lambda: step(False), nt, warmup=2)
+    return out
+
+
+# -------------------------------------------------------------------------------------------- parent
+def _run_child(args: list[str], env: dict, timeout: float) -> dict:
+    with tempfile.NamedTemporaryFile(suffix=".json", delete=False) as f:
+        path = f.name
+    t0 = time.perf_counter()
+    try:
+        p = subprocess.run([sys.executable, __file__, *args, "--child-out", path], env=env, timeout=timeout,
+                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        log = p.stdout
+        if p.returncode != 0 or not os.path.getsize(path):
+            return {"error": f"child exited {p.returncode}", "log_tail": log[-3000:], "wall_s": time.perf_counter() - t0}
+        res = json.loads(pathlib.Path(path).read_text())
+        res["wall_s"] = time.perf_counter() - t0
+        sys.stderr.write(log[-4000:])
+        return res
+    except subprocess.TimeoutExpired as exc:
+        return {"error": f"child timed out after {timeout:.0f} s",
+                "log_tail": (exc.stdout or "")[-3000:] if isinstance(exc.stdout, str) else ""}
+    finally:
+        os.unlink(path)
+
+
+def _probe(flags: str) -> str | None:
+    """None if a process with these XLA_FLAGS starts and runs a jitted add, else its error."""
+    env = dict(os.environ, XLA_FLAGS=flags)
+    code = "import jax, jax.numpy as jnp; print(float(jax.jit(lambda x: x + 1)(jnp.float32(1))))"
+    try:
+        p = subprocess.run([sys.executable, "-c", code], env=env, timeout=120, stdout=subprocess.PIPE,
+                           stderr=subprocess.STDOUT, text=True)
+    except subprocess.TimeoutExpired:
+        return "probe timed out"
+    return None if p.returncode == 0 and "2.0" in p.stdout else (p.stdout[-600:] or f"exit {p.returncode}")
+
+
+def ratios_from(result: dict) -> dict:
+    t = result.get("torch", {})
+    out = {"note": "torch time / jax time, so > 1 = JAX faster; per flag set and variant"}
+    if "forward_batch1_eager_ms" not in t:
+        return out
+    tf32, tbf = t["train_step_800_eager_float32_ms"], t["train_step_800_eager_bf16_autocast_ms"]
+    best = {"sample": (None, float("inf")), "train_float32": (None, float("inf")), "train_bfloat16": (None, float("inf"))}
+    for fs, res in result.get("jax", {}).items():
+        for name, r in res.get("sample_batch1", {}).items():
+            if "median_ms" in r:
+                out[f"{fs}:sample:{name}"] = {"vs_torch_eager": t["forward_batch1_eager_ms"] / r["median_ms"],
+                                              "vs_torch_cuda_graph": t["forward_batch1_cuda_graph_ms"] / r["median_ms"]}
+                if r["median_ms"] < best["sample"][1]:
+                    best["sample"] = (f"{fs}:{name}", r["median_ms"])
+        for name, r in res.get("train_step", {}).items():
+            if "ms" in r:
+                out[f"{fs}:train:{name}"] = {"throughput_vs_torch_eager_float32": tf32 / r["ms"],
+                                             "throughput_vs_torch_bf16_autocast": tbf / r["ms"]}
+                k = "train_float32" if name.startswith("float32") else "train_bfloat16"
+                if r["ms"] < best[k][1] and "bf16params" not in name:
+                    best[k] = (f"{fs}:{name}", r["ms"])
+    summary = {}
+    if best["sample"][0]:
+        summary["sample_best"] = {"variant": best["sample"][0], "ms": best["sample"][1], "target_ms": 0.3,
+                                  "met": best["sample"][1] <= 0.3,
+                                  "vs_torch_cuda_graph": t["forward_batch1_cuda_graph_ms"] / best["sample"][1]}
+    for k, target in (("train_float32", 2.5), ("train_bfloat16", 4.0)):
+        if best[k][0]:
+            x = tf32 / best[k][1]
+            summary[k + "_best"] = {"variant": best[k][0], "ms": best[k][1], "throughput_vs_torch_eager_float32": x,
+                                    "target": target, "met": x >= target}
+    out["summary"] = summary
     return out
 
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--quick", action="store_true", help="fewer repeats and variants (smoke test)")
+    p.add_argument("--quick", action="store_true", help="tiny plan, fewer repeats (smoke test)")
     p.add_argument("--out", default=None)
+    p.add_argument("--flag-sets", default=None, help="comma list of FLAG_SETS names (default: the plan's)")
+    p.add_argument("--plan", default=None, help="JSON {flag_set: {sample: [...], train: [...], profile: [...]}}")
+    p.add_argument("--budget-s", type=float, default=560.0, help="stop starting children after this many seconds")
+    p.add_argument("--previous", default=None, help="JSON file whose content is kept under 'previous_session'")
+    p.add_argument("--widths", default="256,512,1024", help="U-Net down_dims (smaller only for smoke tests)")
+    p.add_argument("--child", choices=("jax", "torch"), default=None, help=argparse.SUPPRESS)
+    p.add_argument("--child-plan", default=None, help=argparse.SUPPRESS)
+    p.add_argument("--child-out", default=None, help=argparse.SUPPRESS)
     a = p.parse_args(argv)
-    result = {"benchmark": "SECD policy vs PyTorch DP U-Net"}
-    for name, fn in (("jax", jax_section), ("torch", torch_section)):
+
+    if a.child:
         try:
-            result[name] = fn(a.quick)
+            if a.child == "jax":
+                res = jax_child(json.loads(a.child_plan), a.quick, tempfile.mkdtemp(prefix="jaxprof_"),
+                                tuple(int(w) for w in a.widths.split(",")))
+            else:
+                res = torch_child(a.quick)
         except Exception:
-            result[name] = {"error": traceback.format_exc()}
-    j, t = result.get("jax", {}), result.get("torch", {})
-    ratios = {}
-    try:
-        best_sample = min(v["median_ms"] for v in j["sample_batch1_ms"].values() if "median_ms" in v)
-        ratios["sample_vs_torch_eager"] = t["forward_batch1_eager_ms"] / best_sample
-        ratios["sample_vs_torch_cuda_graph"] = t["forward_batch1_cuda_graph_ms"] / best_sample
-        ratios["train_throughput_float32_vs_torch_eager"] = t["train_step_800_eager_float32_ms"] / j["train_step"]["float32/xla"]["ms"]
-        best_bf16 = min(v["ms"] for k, v in j["train_step"].items() if k.startswith("bfloat16") and "ms" in v)
-        ratios["train_throughput_bf16_vs_torch_eager"] = t["train_step_800_eager_float32_ms"] / best_bf16
-        ratios["train_throughput_bf16_vs_torch_bf16_autocast"] = t["train_step_800_eager_bf16_autocast_ms"] / best_bf16
-    except (KeyError, ValueError, TypeError):
-        pass
-    result["ratios"] = ratios
-    text = json.dumps(result, indent=1)
+            res = {"error": traceback.format_exc()[-3000:]}
+        pathlib.Path(a.child_out).write_text(json.dumps(res))
+        return
+
+    t_start = time.perf_counter()
+    plan = json.loads(a.plan) if a.plan else (QUICK_PLAN if a.quick else DEFAULT_PLAN)
+    sets = a.flag_sets.split(",") if a.flag_sets else list(plan)
+    quick = ["--quick"] if a.quick else []
+    result = {"benchmark": "SECD policy vs PyTorch DP U-Net (benchmarks/bench_policy.py)", "flag_sets": {},
+              "plan": plan}
+    prev = None
+    if a.previous and pathlib.Path(a.previous).exists():
+        prev = json.loads(pathlib.Path(a.previous).read_text())
+    out_path = pathlib.Path(a.out) if a.out else None
+
+    def write():
+        result["ratios"] = ratios_from(result)
+        if prev is not None:
+            result["previous_session"] = prev
+        text = json.dumps(result, indent=1)
+        if out_path is not None:
+            out_path.parent.mkdir(parents=True, exist_ok=True)
+            out_path.write_text(text + "\n")
+        return text
+
+    result["torch"] = _run_child(["--child", "torch", *quick], dict(os.environ), timeout=240)
+    print(f"torch: {json.dumps({k: v for k, v in result['torch'].items() if 'ms' in k})}", file=sys.stderr, flush=True)
+    write()
+    cache_dir = tempfile.mkdtemp(prefix="xla_autotune_")
+    cache_flag = AUTOTUNE_CACHE_FLAG.format(cache_dir)
+    use_cache = _probe(cache_flag) is None
+    result["autotune_cache_flag_accepted"] = use_cache
+    result["jax"] = {}
+    for fs in sets:
+        left = a.budget_s - (time.perf_counter() - t_start)
+        if left < 45:
+            result["flag_sets"][fs] = {"skipped": f"time budget ({a.budget_s:.0f} s) used up"}
+            continue
+        flags = FLAG_SETS[fs]
+        err = _probe(flags) if flags else None
+        full = (flags + " " + cache_flag).strip() if use_cache else flags
+        result["flag_sets"][fs] = {"xla_flags": flags, "accepted": err is None, **({"probe_error": err} if err else {})}
+        if err is not None:
+            print(f"flag set {fs}: rejected: {err[-300:]}", file=sys.stderr, flush=True)
+            write()
+            continue
+        env = dict(os.environ, XLA_FLAGS=full)
+        child_plan = {k: plan[fs].get(k, []) for k in ("sample", "train", "profile")}
+        print(f"--- flag set {fs}: {flags or '(XLA defaults)'}", file=sys.stderr, flush=True)
+        result["jax"][fs] = _run_child(["--child", "jax", "--child-plan", json.dumps(child_plan), "--widths", a.widths, *quick], env,
+                                       timeout=max(left - 10, 30))
+        write()
+    result["wall_s"] = time.perf_counter() - t_start
+    text = write()
     print(text)
-    plat = jax.devices()[0].platform
-    path = pathlib.Path(a.out or pathlib.Path(__file__).parent / "results" / f"policy_{plat}.json")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(text + "\n")
+    if out_path is None:
+        import jax
+
+        plat = jax.devices()[0].platform
+        path = ROOT / "benchmarks" / "results" / f"policy_{plat}.json"
+        path.write_text(text + "\n")
 
 
 if __name__ == "__main__":

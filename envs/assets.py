@@ -69,7 +69,9 @@ def _cup_bodies(n_cups: int) -> str:
     return "\n".join(out)
 
 
-def _pairs(n_cups: int, floor_condim: int) -> str:
+def _pairs(n_cups: int, floor_condim: int, cup_cup: bool = True) -> str:
+    """The explicit contact pairs; cup_cup=False leaves out the cylinder-cylinder cup pairs (MJX tests
+    every listed pair every substep whether or not the cups are near each other)."""
     out = []
     for i in range(n_cups):
         cup = f"cup{i}"
@@ -79,7 +81,7 @@ def _pairs(n_cups: int, floor_condim: int) -> str:
         for g in ("finger_l_pad0", "finger_l_pad1", "finger_r_pad0", "finger_r_pad1"):
             out.append(f'<pair geom1="{g}" geom2="{cup}" condim="3" friction="1.5 1.5 0.005 0.0001 0.0001" {_CONTACT}/>')
         out.append(f'<pair geom1="palm" geom2="{cup}" condim="3" friction="1 1 0.005 0.0001 0.0001" {_CONTACT}/>')
-        for j in range(i + 1, n_cups):
+        for j in range(i + 1, n_cups if cup_cup else 0):
             out.append(f'<pair geom1="{cup}" geom2="cup{j}" condim="3" friction="0.5 0.5 0.005 0.0001 0.0001" {_CONTACT}/>')
     return "\n".join(out)
 
@@ -171,8 +173,10 @@ def _header(name: str) -> str:
 </asset>"""
 
 
-def conveyor_xml(n_cups: int, floor_condim: int = 1) -> str:
-    """Conveyor Cup scene: belt strip (visual), basket (visual walls), `n_cups` cups, gripper."""
+def conveyor_xml(n_cups: int, floor_condim: int = 1, cup_cup_pair: bool = True) -> str:
+    """Conveyor Cup scene: belt strip (visual), basket (visual walls), `n_cups` cups, gripper.
+
+    cup_cup_pair=False drops the cup-cup contact pairs (the env's xy penalty force still separates cups)."""
     bx, by = BASKET_CENTER
     h, rim = BASKET_HALF, BASKET_RIM
     x0, x1 = BELT_X
@@ -199,7 +203,7 @@ def conveyor_xml(n_cups: int, floor_condim: int = 1) -> str:
   {_cup_bodies(n_cups)}
 </worldbody>
 <contact>
-{_pairs(n_cups, floor_condim)}
+{_pairs(n_cups, floor_condim, cup_cup_pair)}
 </contact>
 {_actuators()}
 </mujoco>"""

@@ -12,9 +12,11 @@ contact is frictionless (condim 1) and every substep applies, through `xfrc_appl
 centre of mass, the regularised moving-surface friction
     F_xy = clip_norm(m (v_surface - v_cup_xy) / tau, mu m g),  tau = 0.02 s, mu = 0.6,
 while the cup's lowest point touches the floor; v_surface = (belt_speed, 0) on the strip, 0 elsewhere
-(the table friction). Cup-cup contact is a penalty force in xy on the centre distance (an MJX
-cylinder-cylinder pair cost ~35 % of the step time). `belt_emulation=False` builds the plain model (cup
-floor friction condim 3, no belt force), used to compare MJX with C MuJoCo.
+(the table friction). Cups are kept apart by a penalty force in xy on the centre distance and, by
+default, also by an MJX cylinder-cylinder contact pair; `cup_cup_contact=False` drops the pair (MJX
+evaluates every listed pair every substep; benchmarks/results/envs_gpu_h100.json gives its cost).
+`belt_emulation=False` builds the plain model (cup floor friction condim 3, no belt force), used to
+compare MJX with C MuJoCo.
 
 Observation (flat float32, world frame), in this order:
   tcp_pos    [3]       TCP position (m)
@@ -72,6 +74,7 @@ class ConveyorCupConfig(GripperTaskConfig):
     spawn_jitter: float = 0.04
     x_fail: float = 0.85  # m, a cup past this x is lost (end of the reachable workspace)
     belt_emulation: bool = True
+    cup_cup_contact: bool = True  # False: no MJX cup-cup contact pair, only the xy penalty force (faster)
     workspace_lo: tuple = (-0.55, -0.25, 0.03)  # TCP set-point box (m)
     workspace_hi: tuple = (0.9, 0.45, 0.35)
     gripper_home: tuple = (-0.05, 0.15, 0.2)
@@ -86,6 +89,8 @@ class ConveyorCupConfig(GripperTaskConfig):
         V.check_float("spawn_x", self.spawn_x, low=-0.8, high=0.0)
         V.check_float("spawn_jitter", self.spawn_jitter, low=0.0, high=0.2)
         V.check_float("x_fail", self.x_fail, low=0.2, high=assets.BELT_X[1])
+        if not isinstance(self.cup_cup_contact, bool):
+            raise ValueError(f"cup_cup_contact must be a bool; got {self.cup_cup_contact!r}")
 
 
 def default_config() -> ConveyorCupConfig:
@@ -97,7 +102,8 @@ class ConveyorCup(Env):
 
     def __init__(self, config: ConveyorCupConfig | None = None):
         self.config = cfg = config or default_config()
-        xml = assets.conveyor_xml(cfg.n_cups, floor_condim=1 if cfg.belt_emulation else 3)
+        xml = assets.conveyor_xml(cfg.n_cups, floor_condim=1 if cfg.belt_emulation else 3,
+                                  cup_cup_pair=cfg.cup_cup_contact)
         self.mj_model = mujoco.MjModel.from_xml_string(xml)
         self.mj_model.opt.timestep = cfg.sim_dt
         self.mjx_model = mjx.put_model(self.mj_model, impl="jax")

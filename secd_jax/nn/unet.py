@@ -59,6 +59,10 @@ class UNetConfig:
     compute_dtype: None (= the parameters' dtype), 'float32', 'bfloat16' or 'float64'. Group statistics
       and the normalise/Mish/FiLM tail always run in >= float32; outputs come back in the params' dtype.
     fuse_film: compute all blocks' FiLM projections with one matrix product (same numbers).
+    split_skip: in each up level, do not concatenate x with the skip map: the first residual block's
+      k-tap conv and 1x1 residual conv apply the matching input-channel slices of their (unchanged)
+      weights to x and to the skip separately and add the results (same function, same parameters;
+      sums in a different order, so equal up to rounding). A speed switch (benchmarks/bench_policy.py).
     """
 
     input_dim: int
@@ -72,6 +76,7 @@ class UNetConfig:
     conv_impl: str = "xla"
     compute_dtype: str | None = None
     fuse_film: bool = False
+    split_skip: bool = False
 
     def __post_init__(self) -> None:
         V.check_int("UNetConfig.input_dim", self.input_dim, min_value=1)
@@ -94,7 +99,7 @@ class UNetConfig:
         if dims[0] % FINAL_BLOCK_GROUPS:
             raise ValueError(f"UNetConfig.down_dims[0] = {dims[0]} must be divisible by {FINAL_BLOCK_GROUPS} "
                              "(DP's final Conv1dBlock always uses 8 groups)")
-        for name in ("cond_predict_scale", "second_index_embedding", "fuse_film"):
+        for name in ("cond_predict_scale", "second_index_embedding", "fuse_film", "split_skip"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"UNetConfig.{name} must be a bool; got {getattr(self, name)!r}")
         if self.conv_impl not in L.CONV_IMPLS:
@@ -265,13 +270,32 @@ def _step_embedding(p: Params, t: Array, batch: int, e: int, pdt: Any, cdt: Any)
     return L.linear(p["linear1"], L.mish(L.linear(p["linear0"], h)))
 
 
-def _conv_block(p: Params, x: Array, *, k: int, groups: int, impl: str, film: tuple[Array, Array] | None = None,
-                residual: Array | None = None) -> Array:
+def _conv_parts(p: Params, xs: Array | tuple[Array, ...], *, padding: int = 0, impl: str) -> Array:
+    """Conv1d of the channel concatenation of `xs` without building it: x [B, T, Cin] or a tuple of
+    [B, T, C_i] with sum C_i = Cin -> [B, T, Cout]. Each part meets the input-channel slice of w that the
+    concatenation would have met; the partial outputs are summed, then the bias is added once."""
+    if not isinstance(xs, tuple):
+        return L.conv1d(p, xs, padding=padding, impl=impl)
+    y, start = None, 0
+    for x in xs:
+        c = x.shape[-1]
+        part = L.conv1d({"w": p["w"][:, start:start + c]}, x, padding=padding, impl=impl)
+        y = part if y is None else y + part
+        start += c
+    if start != p["w"].shape[1]:
+        raise ValueError(f"_conv_parts: inputs have {start} channels in all, the weight expects {p['w'].shape[1]}")
+    return y + p["b"].astype(y.dtype) if "b" in p else y
+
+
+def _conv_block(p: Params, x: Array | tuple[Array, ...], *, k: int, groups: int, impl: str,
+                film: tuple[Array, Array] | None = None, residual: Array | None = None) -> Array:
     """Conv1d(k, pad k//2) -> GroupNorm -> Mish [-> FiLM] [+ residual]: x [B, T, Cin] -> [B, T, Cout].
 
+    x may be a tuple of maps whose channel concatenation is the input (see `_conv_parts`).
     The tail after the group statistics is one elementwise expression in >= float32, cast once at the end.
     """
-    h = L.conv1d(p["conv"], x, padding=k // 2, impl=impl)
+    h = _conv_parts(p["conv"], x, padding=k // 2, impl=impl)
+    out_dtype = (x[0] if isinstance(x, tuple) else x).dtype
     sdt = L._stat_dtype(h.dtype)
     y = L.mish(L.group_norm(p["norm"], h, groups, out_dtype=sdt))
     if film is not None:
@@ -279,7 +303,7 @@ def _conv_block(p: Params, x: Array, *, k: int, groups: int, impl: str, film: tu
         y = y * scale[:, None, :] + shift[:, None, :] if scale is not None else y + shift[:, None, :]
     if residual is not None:
         y = y + residual.astype(sdt)
-    return y.astype(x.dtype)
+    return y.astype(out_dtype)
 
 
 def _films(params: Params, cfg: UNetConfig, cond: Array, cdt: Any) -> dict[tuple[str, ...], tuple[Array | None, Array]]:
@@ -303,10 +327,17 @@ def _films(params: Params, cfg: UNetConfig, cond: Array, cdt: Any) -> dict[tuple
     return out
 
 
-def _res_block(p: Params, x: Array, film: tuple[Array | None, Array], cfg: UNetConfig, impl: str) -> Array:
+def _res_block(p: Params, x: Array | tuple[Array, ...], film: tuple[Array | None, Array], cfg: UNetConfig,
+               impl: str) -> Array:
+    """x [B, T, Cin], or (x, skip) whose channel concatenation is the input (cfg.split_skip)."""
     k, g = cfg.kernel_size, cfg.n_groups
     h = _conv_block(p["conv0"], x, k=k, groups=g, impl=impl, film=film)
-    res = L.conv1d(p["residual"], x, impl=impl) if "residual" in p else x
+    if "residual" in p:
+        res = _conv_parts(p["residual"], x, impl=impl)
+    elif isinstance(x, tuple):
+        res = jnp.concatenate(x, axis=-1)
+    else:
+        res = x
     return _conv_block(p["conv1"], h, k=k, groups=g, impl=impl, residual=res)
 
 
@@ -351,7 +382,7 @@ def apply_features(params: Params, cfg: UNetConfig, sample: Array, timestep: Arr
     down_maps = tuple(skips)
     for l in range(n - 1):
         lp = params["up"][f"level{l}"]
-        x = jnp.concatenate([x, skips.pop()], axis=-1)
+        x = (x, skips.pop()) if cfg.split_skip else jnp.concatenate([x, skips.pop()], axis=-1)
         x = _res_block(lp["res0"], x, films[("up", f"level{l}", "res0")], cfg, impl)
         x = _res_block(lp["res1"], x, films[("up", f"level{l}", "res1")], cfg, impl)
         x = L.conv_transpose1d(lp["upsample"], x, stride=2, padding=1, impl=impl)

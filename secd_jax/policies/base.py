@@ -57,6 +57,7 @@ class NetworkConfig:
     compute_dtype: None/'float32' or 'bfloat16' (float32 params, bf16 matmuls/convs).
     conv_impl: 'xla', 'im2col' (same numbers) or 'auto': im2col on CPU, where XLA's convolutions
       inside `lax.scan`/while loops run about 6x slower than outside them (measured), else 'xla'.
+    fuse_film, split_skip: U-Net speed switches with the same function and parameters (see UNetConfig).
     """
 
     down_dims: tuple[int, ...] = (256, 512, 1024)
@@ -70,6 +71,7 @@ class NetworkConfig:
     compute_dtype: str | None = None
     conv_impl: str = "auto"
     fuse_film: bool = False
+    split_skip: bool = False
 
     def __post_init__(self):
         dims = tuple(V.check_int(f"NetworkConfig.down_dims[{i}]", d, min_value=1) for i, d in enumerate(self.down_dims))
@@ -113,6 +115,7 @@ class NetworkConfig:
             conv_impl=self.resolved_conv_impl(),
             compute_dtype=self.compute_dtype,
             fuse_film=self.fuse_film,
+            split_skip=self.split_skip,
         )
 
 
