@@ -48,7 +48,8 @@ class TaskConfig:
 class RunConfig:
     """out_dir: run directory; eval_every / checkpoint_every / log_every in host iterations
     (each = train.steps_per_iter optimiser steps); keep_last checkpoints; seed: root key;
-    videos: episodes rendered at the end (0 = none); resume: continue from out_dir's last checkpoint."""
+    videos: episodes rendered at the end (0 = none); resume: continue from out_dir's last checkpoint;
+    tensorboard: also write the metrics as TensorBoard event files under out_dir/tensorboard/seed_<s>."""
 
     out_dir: str = "runs/quickstart"
     seed: int = 0
@@ -59,6 +60,7 @@ class RunConfig:
     videos: int = 2
     resume: bool = False
     progress: bool = True
+    tensorboard: bool = True
 
     def __post_init__(self):
         for name in ("log_every", "eval_every", "checkpoint_every", "keep_last"):

@@ -3,6 +3,7 @@
 
     run_dir/config.json        the full config (also inside every checkpoint)
     run_dir/metrics.jsonl      one line per logged iteration (per-seed losses) and per evaluation
+    run_dir/tensorboard/seed_<s>/  the same scalars as TensorBoard event files (run.tensorboard)
     run_dir/normalizers.json   obs / action normalisers fitted on the training split
     run_dir/ckpt_*.npz/.json   checkpoints (see secd_jax.checkpoint); best.npz; last.json
     run_dir/results.json       per-seed best / final-five mean, across-seed mean and std, last eval
@@ -20,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from secd_jax import checkpoint, config as config_lib, data as data_lib, evaluate, normalizer, train
+from secd_jax import checkpoint, config as config_lib, data as data_lib, evaluate, normalizer, tensorboard, train
 from secd_jax.policies import registry
 
 
@@ -168,6 +169,7 @@ def run(cfg: config_lib.ExperimentConfig) -> dict[str, Any]:
     rollout = evaluate.make_rollout(env, planner, cfg.eval)
     eval_keys = evaluate.episode_keys(cfg.eval)
     metrics_file = open(run_dir / "metrics.jsonl", "a")
+    boards = [tensorboard.SummaryWriter(run_dir / "tensorboard" / f"seed_{s}") for s in range(tcfg.seeds)] if cfg.run.tensorboard else []
     best = {"value": max([h[-1]["success_rate"] for h in history if h] or [-1.0])}
     n_params = policy.param_count(_seed_params(state, 0))
 
@@ -186,6 +188,8 @@ def run(cfg: config_lib.ExperimentConfig) -> dict[str, Any]:
             row["skipped_updates"] = np.asarray(jax.device_get(st.skipped)).tolist()
             metrics_file.write(json.dumps(row) + "\n")
             metrics_file.flush()
+            for s, board in enumerate(boards):
+                board.scalars(step, {f"train/{k}": np.asarray(v)[s] for k, v in metrics.items() if np.ndim(v) == 1})
         evaluated = False
         if iteration % cfg.run.eval_every == 0 or last:
             results = evaluate_all(st)
@@ -193,6 +197,10 @@ def run(cfg: config_lib.ExperimentConfig) -> dict[str, Any]:
                 history[s].append(dict(r, step=step))
             evaluated = True
             rates = [r["success_rate"] for r in results]
+            for board, r in zip(boards, results):
+                scalars = {f"eval/{k}": v for k, v in r.items() if isinstance(v, (int, float))}
+                scalars["eval/success_ci95_low"], scalars["eval/success_ci95_high"] = r["success_ci95"]
+                board.scalars(step, scalars)
             metrics_file.write(json.dumps({"kind": "eval", "step": step, "per_seed": results}) + "\n")
             metrics_file.flush()
             log(f"step {step}: success {np.mean(rates):.3f} per seed {rates} "
@@ -210,6 +218,8 @@ def run(cfg: config_lib.ExperimentConfig) -> dict[str, Any]:
     state = train.fit(policy, tcfg, dataset, sampler, state, callback=callback, progress=cfg.run.progress)
     train_seconds = time.time() - t0
     metrics_file.close()
+    for board in boards:
+        board.close()
 
     per_seed = [evaluate.training_report(h) for h in history]
     results = {
