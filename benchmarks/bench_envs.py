@@ -2,7 +2,8 @@
 
     python benchmarks/bench_envs.py --mode table  --batches 1024,8192,32768,131072 --steps 20 --cpu-threads 16
     python benchmarks/bench_envs.py --mode levers --lever-batch 32768 --steps 20 --cpu-threads 16
-    python benchmarks/bench_envs.py --merge A.json B.json --out benchmarks/results/envs_gpu_h100.json
+    python benchmarks/bench_envs.py --mode success --out success.json      # levers' expert success (CPU is enough)
+    python benchmarks/bench_envs.py --merge A.json B.json C.json --out benchmarks/results/envs_gpu_h100.json
 
 MJX rows (`mjx`): for each task and batch B the compiled closed-loop rollout
 `jit(vmap(scan(expert -> env.step)))` over `--steps` control steps (10 physics substeps each). Compile
@@ -359,6 +360,33 @@ def run_levers(a, res, t_start) -> None:
         print(json.dumps(res["flag_levers"][name]), file=sys.stderr, flush=True)
 
 
+def run_success(a, res) -> None:
+    """Whole expert episodes (by chunks of --steps) for each lever: success rate and finiteness (the
+    levers that change physics must keep the experts' success; runs on CPU as well)."""
+    import jax
+    import jax.numpy as jnp
+
+    import envs
+    from envs.experts import make_expert
+
+    b = a.success_batch
+    for item in [x for x in a.success_levers.split(",") if x]:
+        task, lever = item.split(":", 1)
+        t0 = time.perf_counter()
+        env = make_env(task, lever)
+        run = envs.rollout_fn(env, make_expert(env), a.steps)
+        s = envs.batch_reset(env, jax.random.split(jax.random.PRNGKey(7), b))
+        args = (jnp.ones(b, jnp.float32), jnp.zeros(b, jnp.float32))
+        for c in range(-(-env.config.episode_length // a.steps)):
+            s, _ = run(s, jax.random.split(jax.random.PRNGKey(50 + c), b), *args)
+        r = {"task": task, "config": lever, "episodes": b, "device": str(jax.devices()[0]),
+             "expert_success": float(jnp.mean(s.info["success"].astype(jnp.float32))),
+             "all_finite": bool(jnp.all(jnp.isfinite(s.data.qpos)) & jnp.all(jnp.isfinite(s.data.qvel))),
+             "wall_s": time.perf_counter() - t0}
+        res["expert_success"].append(r)
+        print(json.dumps(r), file=sys.stderr, flush=True)
+
+
 def speedups(res: dict) -> dict:
     out = {}
     tasks = sorted({r["task"] for r in res.get("mjx", []) + res.get("levers", []) if "task" in r})
@@ -372,7 +400,7 @@ def speedups(res: dict) -> dict:
         lev = [r for r in res.get("levers", []) if r.get("task") == task and "physics_steps_per_s" in r]
         entry = {"c_mujoco_best": {k: c_best[k] for k in ("ctrl", "batch", "threads", "physics_steps_per_s")}}
         if c_replay:
-            entry["c_mujoco_replay"] = c_replay["physics_steps_per_s"]
+            entry["c_mujoco_replay"] = {k: c_replay[k] for k in ("batch", "threads", "physics_steps", "physics_steps_per_s")}
         if ok:
             big = max(ok, key=lambda r: r["batch"])
             fast = max(ok, key=lambda r: r["physics_steps_per_s"])
@@ -381,13 +409,25 @@ def speedups(res: dict) -> dict:
                                                  "compile_s": big["compile_s"]}
             entry["default_fastest"] = {"batch": fast["batch"], "mjx": fast["physics_steps_per_s"],
                                         "mjx_over_c_best": fast["physics_steps_per_s"] / c_best["physics_steps_per_s"]}
-        if lev:
-            best = max(lev, key=lambda r: r["physics_steps_per_s"])
-            entry["best_lever"] = {"config": best["config"], "batch": best["batch"], "mjx": best["physics_steps_per_s"],
-                                   "mjx_over_c_best_default_model": best["physics_steps_per_s"] / c_best["physics_steps_per_s"]}
+            if c_replay:
+                entry["default_fastest"]["mjx_over_c_replay"] = fast["physics_steps_per_s"] / c_replay["physics_steps_per_s"]
+        # A lever is valid when whole expert episodes with it stay finite and succeed >= 95% (--mode success).
+        checked = {(r["task"], r["config"]): r for r in res.get("expert_success", [])}
+        valid = ok + [r for r in lev if r["config"] == "default" or (
+            (r["task"], r["config"]) in checked and checked[(r["task"], r["config"])]["expert_success"] >= 0.95
+            and checked[(r["task"], r["config"])]["all_finite"])]
+        for key, rows in (("best_lever", lev), ("best_valid_lever", valid)):
+            if not rows:
+                continue
+            best = max(rows, key=lambda r: r["physics_steps_per_s"])
+            entry[key] = {"config": best["config"], "batch": best["batch"], "mjx": best["physics_steps_per_s"],
+                          "mjx_over_c_best_default_model": best["physics_steps_per_s"] / c_best["physics_steps_per_s"]}
+            if (best["task"], best["config"]) in checked:
+                entry[key]["expert_success"] = checked[(best["task"], best["config"])]["expert_success"]
             same = best.get("c_mujoco_held_same_model")
             if same:
-                entry["best_lever"]["mjx_over_c_held_same_model"] = best["physics_steps_per_s"] / same["physics_steps_per_s"]
+                entry[key]["c_mujoco_held_same_model"] = same["physics_steps_per_s"]
+                entry[key]["mjx_over_c_held_same_model"] = best["physics_steps_per_s"] / same["physics_steps_per_s"]
         entry["target"] = "mjx_over_c >= 4 at the largest batch that fits, compile < 60 s"
         out[task] = entry
     return out
@@ -395,7 +435,7 @@ def speedups(res: dict) -> dict:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--mode", choices=("table", "levers", "all"), default="all")
+    p.add_argument("--mode", choices=("table", "levers", "all", "success"), default="all")
     p.add_argument("--batches", default="1024,8192,32768,131072")
     p.add_argument("--steps", type=int, default=20, help="control steps per timed rollout (divides the episodes)")
     p.add_argument("--repeats", type=int, default=2, help="timed executions for batches <= 8192")
@@ -408,16 +448,31 @@ def main(argv=None) -> int:
     p.add_argument("--no-breakdown", dest="breakdown", action="store_false")
     p.add_argument("--no-flag-levers", dest="flag_levers", action="store_false")
     p.add_argument("--budget-s", type=float, default=540.0, help="start no new row after this many seconds")
+    p.add_argument("--success-batch", type=int, default=32, help="episodes per lever in --mode success")
+    p.add_argument("--success-levers", default="conveyor_cup:no_cup_cup_pair,conveyor_cup:iter3_ls4,"
+                   "conveyor_cup:no_cup_cup_pair+iter3_ls4,cup_place:iter3_ls4", help="task:lever list for --mode success")
     p.add_argument("--merge", nargs="+", default=None, help="merge result files (table + levers) into --out")
     p.add_argument("--note", default="")
+    p.add_argument("--attach", nargs="*", default=None, help="NAME=FILE.json pieces added to a --merge result")
     p.add_argument("--out", default="", help="results JSON path (default benchmarks/results/envs_<device>.json)")
     a = p.parse_args(argv)
     if a.merge:
-        res = {"mjx": [], "c_mujoco": [], "levers": [], "flag_levers": {}, "stage_breakdown": {}, "largest_batch": {}, "runs": []}
-        for path in a.merge:
-            part = json.loads(pathlib.Path(path).read_text())
-            for k in ("mjx", "c_mujoco", "levers"):
-                res[k] += part.get(k, [])
+        res = {"mjx": [], "c_mujoco": [], "levers": [], "expert_success": [], "flag_levers": {}, "stage_breakdown": {},
+               "largest_batch": {}, "runs": []}
+        parts = [json.loads(pathlib.Path(path).read_text()) for path in a.merge]
+        done = {(r.get("task"), r.get("config"), r.get("batch")) for part in parts for k in ("mjx", "levers")
+                for r in part.get(k, []) if "physics_steps_per_s" in r}
+        for part in parts:
+            for k in ("mjx", "c_mujoco", "levers", "expert_success"):
+                # a row skipped for time in one run and measured in another keeps only the measurement
+                for r in part.get(k, []):
+                    ident = (r.get("task"), r.get("config"), r.get("batch"))
+                    if "skipped" in r and ident in done:
+                        continue
+                    if "skipped" in r:
+                        done.add(ident)  # one 'skipped' row per configuration
+                    res[k].append(r)
+        for part in parts:
             for k in ("flag_levers", "stage_breakdown", "model"):
                 res.setdefault(k, {}).update(part.get(k, {}))
             for t, b in part.get("largest_batch", {}).items():
@@ -425,6 +480,9 @@ def main(argv=None) -> int:
             res["runs"].append({k: part.get(k) for k in ("device", "jax", "mujoco", "host", "cpu_count", "command", "wall_s", "xla_flags")})
         res["device"] = res["runs"][0]["device"]
         res["note"] = a.note
+        for item in a.attach or []:
+            name, path = item.split("=", 1)
+            res[name] = json.loads(pathlib.Path(path).read_text())
         res["speedup"] = speedups(res)
         text = json.dumps(res, indent=2)
         pathlib.Path(a.out).write_text(text + "\n")
@@ -441,12 +499,14 @@ def main(argv=None) -> int:
         return 2
     t_start = time.perf_counter()
     res = {**_header(jax, mujoco), "command": " ".join(sys.argv), "mjx": [], "c_mujoco": [], "levers": [],
-           "flag_levers": {}, "stage_breakdown": {}, "largest_batch": {}}
+           "flag_levers": {}, "stage_breakdown": {}, "largest_batch": {}, "expert_success": []}
     out = pathlib.Path(a.out) if a.out else ROOT / "benchmarks" / "results" / f"envs_{res['device']}.json"
     if a.mode in ("table", "all"):
         run_table(a, res, t_start)
     if a.mode in ("levers", "all"):
         run_levers(a, res, t_start)
+    if a.mode == "success":
+        run_success(a, res)
     res["speedup"] = speedups(res)
     res["wall_s"] = time.perf_counter() - t_start
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -22,6 +22,11 @@ in its own child process: forward at batch 1 (eager and CUDA graph), a training 
 (forward + MSE backward + torch.optim.AdamW), eager float32 and bfloat16 autocast.
 Ratios are computed from numbers of the same run on the same card.
 
+Measured (results/policy_gpu_h100.json, H100): RECOMMENDED_XLA_FLAGS (command buffers also for runs of
+fewer than 5 kernels) made every variant faster: f32 im2col train 16.3 -> 14.8 ms, bf16 im2col train
+11.1 -> 10.8 ms, f32 im2col sample 0.89 -> 0.80 ms; without command buffers sample takes 1.24-1.27 ms.
+Suggested for users: export XLA_FLAGS=--xla_gpu_graph_min_graph_size=1 before importing jax.
+
 Flag sets (--flag-sets, names from FLAG_SETS): each is first probed in a tiny child (an unknown flag makes
 XLA abort) and skipped with the probe's error if it does not start. Every set also gets
 --xla_gpu_per_fusion_autotune_cache_dir (if the probe accepts it) so later children reuse the GEMM
@@ -61,6 +66,7 @@ FLAG_SETS = {
     "cublaslt": "--xla_gpu_enable_cublaslt=true",
 }
 AUTOTUNE_CACHE_FLAG = "--xla_gpu_per_fusion_autotune_cache_dir={}"
+RECOMMENDED_XLA_FLAGS = FLAG_SETS["cmdbuf_min1"]
 
 DEFAULT_PLAN = {
     "default": {
