@@ -20,6 +20,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from secd_jax._fusion import computed_once
 from secd_jax._validate import check_float, check_int
 
 PyTree = Any
@@ -76,7 +77,7 @@ def update(ema_state: EmaState, params: PyTree, cfg: EmaConfig = EmaConfig()) ->
     got, want = jax.tree.structure(params), jax.tree.structure(ema_state.params)
     if got != want:
         raise ValueError(f"params must have the same tree structure as ema_state.params; got {got} vs {want}")
-    decay = decay_value(ema_state.count, cfg)
+    (decay,) = computed_once(decay_value(ema_state.count, cfg))  # read by every leaf: computed once
     new = jax.tree.map(
         lambda e, p: (decay.astype(e.dtype) * e + (1 - decay).astype(e.dtype) * p).astype(e.dtype),
         ema_state.params,

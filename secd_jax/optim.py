@@ -26,6 +26,7 @@ from typing import Any, Callable, Mapping, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from secd_jax._fusion import computed_once
 from secd_jax._validate import check_float, check_int, is_traced
 
 PyTree = Any
@@ -283,16 +284,15 @@ def update(
     decay_leaves = _resolve_decay_mask(params, cfg, decay_mask)
 
     grad_norm = global_norm(g_leaves)
-    if cfg.clip_norm is not None:
-        coef = jnp.minimum(cfg.clip_norm / (grad_norm + _CLIP_EPS), 1.0)
-        g_leaves = [g * coef.astype(g.dtype) for g in g_leaves]
-
     b1, b2 = cfg.betas
     count = state.count + 1
     k = count.astype(jnp.result_type(float))
-    bias1 = 1.0 - b1**k
-    bias2_sqrt = jnp.sqrt(1.0 - b2**k)
     lr_scale = jnp.asarray(lr_scale, jnp.result_type(float))
+    coef = jnp.minimum(cfg.clip_norm / (grad_norm + _CLIP_EPS), 1.0) if cfg.clip_norm is not None else jnp.ones_like(k)
+    # every per-leaf update below reads these scalars: computed once, not inside each leaf's fusion
+    bias1, bias2_sqrt, lr_scale, coef = computed_once(1.0 - b1**k, jnp.sqrt(1.0 - b2**k), lr_scale, coef)
+    if cfg.clip_norm is not None:
+        g_leaves = [g * coef.astype(g.dtype) for g in g_leaves]
 
     new_p, new_m, new_v, deltas = [], [], [], []
     for p, g, m, v, base_lr, decays in zip(p_leaves, g_leaves, m_leaves, v_leaves, lr_leaves, decay_leaves):

@@ -115,8 +115,14 @@ def init_state(policy: Policy, cfg: TrainConfig, key: jax.Array) -> TrainState:
 
 
 def _all_finite(tree) -> jax.Array:
+    """True iff every entry of every leaf is finite, as ONE reduction.
+
+    `all(stack(per-leaf all))` becomes a chain of ~100 scalar ANDs that XLA copies into each of the
+    ~300 `where(finite, new, old)` fusions of the guarded update (an HLO 10x larger, CPU compile time
+    doubled). One reduction over the concatenated leaves is a single fusion that is not copied.
+    """
     leaves = jax.tree_util.tree_leaves(tree)
-    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
+    return jnp.all(jnp.isfinite(jnp.concatenate([jnp.ravel(x) for x in leaves])))
 
 
 def make_step(policy: Policy, cfg: TrainConfig, *, axis_name: str | None = None) -> Callable:

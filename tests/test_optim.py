@@ -256,3 +256,25 @@ def test_converges_on_quadratic():
 
     (params, _), _ = jax.jit(lambda c: jax.lax.scan(body, c, None, length=600))((params, optim.init(params)))
     jax.tree.map(lambda p, t: np.testing.assert_allclose(p, t, atol=1e-3), params, target)
+
+
+def test_step_scalars_are_computed_once_in_the_compiled_update():
+    """The cosine schedule and bias corrections feed every leaf's update but are computed once.
+
+    Regression test: XLA copied them (and the NaN guard's per-leaf reduction) into every per-leaf
+    fusion, which made the compiled training step 10x larger and its CPU compile twice as slow.
+    """
+    from secd_jax import _fusion
+
+    params = {f"w{i}": jnp.full((3, i + 1), 0.5) for i in range(40)}
+    cfg = optim.AdamWConfig(lr=1e-3)
+
+    def step(p, s):
+        return optim.update(p, s, p, cfg, optim.cosine_with_warmup(s.count, 2, 10))
+
+    hlo = jax.jit(step).lower(params, optim.init(params)).compile().as_text()
+    assert hlo.count(" cosine(") == 1
+    assert hlo.count(" power(") <= 2
+    # values are exact, inf and NaN included
+    got = _fusion.computed_once(jnp.float32(1.5), jnp.float32(jnp.inf), jnp.float32(jnp.nan))
+    assert float(got[0]) == 1.5 and np.isposinf(float(got[1])) and np.isnan(float(got[2]))
