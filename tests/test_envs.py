@@ -98,3 +98,23 @@ def test_bad_config_values_name_the_field():
     assert cfg.belt_speed == 0.2 and cfg.episode_length == 300
     with pytest.raises(Exception):
         cfg.belt_speed = 0.1
+
+
+def test_conveyor_without_cup_cup_pair_drops_only_that_pair():
+    """`cup_cup_contact=False` (a speed option: the xy penalty force alone separates the cups) removes
+    exactly the cylinder-cylinder cup pairs from the contact list and nothing else."""
+    import mujoco
+
+    full = envs.make("conveyor_cup").mj_model
+    lean = envs.make("conveyor_cup", cup_cup_contact=False).mj_model
+
+    def pairs(m):
+        return {tuple(sorted((mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, int(m.pair_geom1[i])),
+                              mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, int(m.pair_geom2[i])))))
+                for i in range(m.npair)}
+
+    dropped = pairs(full) - pairs(lean)
+    assert pairs(lean) < pairs(full) and dropped
+    assert all(a.startswith("cup") and b.startswith("cup") for a, b in dropped), dropped
+    with pytest.raises(ValueError, match="cup_cup_contact"):
+        envs.make("conveyor_cup", cup_cup_contact="no")

@@ -168,6 +168,18 @@ def test_conv_impl_and_fused_film_agree(tiny_params):
     np.testing.assert_allclose(np.asarray(_apply(tiny_params, fused, sample, ts, cond)), ref, rtol=1e-5, atol=1e-5)
 
 
+def test_split_skip_equals_concatenation_float64(x64):
+    """split_skip (two convs on x and the skip map instead of one on their concatenation) is the same
+    function with the same parameters, for both conv implementations (float64, random parameters)."""
+    params = jax.tree.map(lambda x: x.astype(jnp.float64), unet.init(jax.random.key(1), TINY))
+    sample, ts, cond = (x.astype(jnp.float64) if x.dtype == jnp.float32 else x for x in _inputs(TINY))
+    for impl in ("xla", "im2col"):
+        cfg = dataclasses.replace(TINY, conv_impl=impl)
+        split = dataclasses.replace(cfg, split_skip=True)
+        np.testing.assert_allclose(np.asarray(unet.apply(params, split, sample, ts, cond)),
+                                   np.asarray(unet.apply(params, cfg, sample, ts, cond)), rtol=1e-12, atol=1e-12)
+
+
 def test_blocks_jit_equals_nojit(tiny_params):
     """Each building block (FiLM'd residual block, down, up, final block) eager == jit."""
     rng = np.random.default_rng(2)
