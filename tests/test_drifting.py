@@ -129,6 +129,31 @@ def test_direction_points_to_positive_on_average():
     assert float(jnp.mean(cos)) > 0
 
 
+def test_lone_far_positive_gives_every_candidate_the_same_pull():
+    """The behaviour behind SECD-D/A's mode collapse on the bimodal toy task (DRIFTING.md "behaviour to
+    keep"): with P = 1 and candidates tight relative to their distance to the positive, every
+    temperature's positive affinity sits on the 1e-3 floor, so V is (nearly) the same translation for
+    all K candidates: no candidate is preferred and nothing splits the cluster toward two modes.
+    Spread candidates instead get unequal pulls (the nearest one most), which is what selects modes."""
+    key = jax.random.PRNGKey(3)
+    k, d = 8, 32
+    centre = jnp.zeros((1, 1, d))
+    y_pos = jnp.full((1, 1, d), 1.0)
+    tight = centre + 1e-3 * jax.random.normal(key, (1, k, d))
+    v, _ = drifting.drift_field(tight, y_pos)
+    v = np.asarray(v[0])
+    mean = v.mean(0)
+    assert np.max(np.linalg.norm(v - mean, axis=1)) < 5e-2 * np.linalg.norm(mean)
+    cos = v @ np.ones(d) / (np.linalg.norm(v, axis=1) * np.sqrt(d))
+    assert np.all(cos > 0.999)
+    spread = centre + 0.5 * jax.random.normal(key, (1, k, d))
+    vs = np.asarray(drifting.drift_field(spread, y_pos)[0][0])
+    pull = np.sum(vs * (np.asarray(y_pos[0]) - np.asarray(spread[0])), axis=1)
+    nearest = int(np.argmin(np.linalg.norm(np.asarray(spread[0]) - np.asarray(y_pos[0]), axis=1)))
+    assert np.std(np.linalg.norm(vs, axis=1)) > 0.1 * np.mean(np.linalg.norm(vs, axis=1))
+    assert pull[nearest] > np.median(pull)
+
+
 def test_per_timestep_variant():
     x = jax.random.normal(jax.random.PRNGKey(8), (3, 4, 5, 2))
     y = jax.random.normal(jax.random.PRNGKey(9), (3, 1, 5, 2))
