@@ -219,5 +219,21 @@ def jit_reset(env: Env) -> Callable:
 
 @functools.lru_cache(maxsize=None)
 def jit_step(env: Env) -> Callable:
-    """The shared `jax.jit(env.step)` of an env (one compiled program per process)."""
-    return jax.jit(env.step)
+    """The shared `jax.jit(env.step)` of an env (one compiled program per process).
+
+    The action is made a strongly typed float32 array before it reaches the compiled program: jit keys
+    its cache on dtype AND weak type, so `jnp.full(10, 0.5)` or a float64 numpy action after a float32
+    one would otherwise recompile MJX's step (about 20 s on a 2-core CPU) for the same computation.
+    """
+    compiled = jax.jit(env.step)
+
+    def step(state: State, action) -> State:
+        return compiled(state, _canonical_action(action))
+
+    step.compiled = compiled  # the jitted function itself (its cache can be inspected)
+    return step
+
+
+def _canonical_action(action) -> jax.Array:
+    """A strongly typed float32 copy of `action` (lax.convert_element_type drops the weak type)."""
+    return jax.lax.convert_element_type(jnp.asarray(action), jnp.float32)

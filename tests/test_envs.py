@@ -60,6 +60,11 @@ def test_api_jit_reset_step_obs_and_determinism(name):
     # NaN actions are sanitised to "hold" instead of poisoning the physics
     s_nan = step(s0, jnp.full(10, jnp.nan))
     assert bool(jnp.all(jnp.isfinite(s_nan.obs)))
+    # weak-typed (jnp.full of a Python float), float64 numpy and list actions reuse the ONE compiled
+    # step: jit keys its cache on weak type too, and each MJX recompile costs ~20 s on 2 cores
+    step(s0, np.zeros(10, np.float64))
+    step(s0, [0.0] * 10)
+    assert step.compiled._cache_size() == 1
 
 
 @pytest.mark.parametrize("name", envs.registered())
