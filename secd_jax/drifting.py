@@ -19,7 +19,7 @@ from secd_jax._validate import check_finite, check_float, check_ndim
 DEFAULT_TEMPERATURES = (0.02, 0.05, 0.2)
 _DIST_FLOOR = 1e-8  # squared-distance floor inside the sqrt
 _SCALE_FLOOR = 1e-3  # floor on S (and on sigma)
-_AFFINITY_FLOOR = 1e-3
+AFFINITY_FLOOR = 1e-3  # DRIFTING.md (the official drift_loss); the paper's Algorithm 2 has none (0)
 _SELF_PENALTY = 100.0  # added to normalised self-distances (finite: -inf gives NaN at K = 1)
 _LAMBDA_FLOOR = 1e-8
 
@@ -52,7 +52,8 @@ def _column_weights(weights, b, k, n, p):
     return w
 
 
-def drift_field(x, y_pos, y_neg=None, *, weights=None, temperatures=DEFAULT_TEMPERATURES, axis_name=None):
+def drift_field(x, y_pos, y_neg=None, *, weights=None, temperatures=DEFAULT_TEMPERATURES, axis_name=None,
+                affinity_floor=AFFINITY_FLOOR):
     """The drift V `[B, K, D]` and diagnostics, all without gradient. Shapes as in `drifting_loss`."""
     x = jax.lax.stop_gradient(jnp.asarray(x, jnp.float32))
     y_pos = jax.lax.stop_gradient(jnp.asarray(y_pos, jnp.float32))
@@ -84,7 +85,7 @@ def drift_field(x, y_pos, y_neg=None, *, weights=None, temperatures=DEFAULT_TEMP
     for tau in temperatures:
         z = -dn / tau
         log_affinity = 0.5 * (jax.nn.log_softmax(z, axis=-1) + jax.nn.log_softmax(z, axis=-2))
-        affinity = w[:, None, :] * jnp.maximum(jnp.exp(log_affinity), _AFFINITY_FLOOR)  # [B, K, T]
+        affinity = w[:, None, :] * jnp.maximum(jnp.exp(log_affinity), affinity_floor)  # [B, K, T]
         s_pos = jnp.sum(jnp.where(is_pos, affinity, 0.0), axis=-1, keepdims=True)
         s_neg = jnp.sum(jnp.where(is_pos, 0.0, affinity), axis=-1, keepdims=True)
         coef = jnp.where(is_pos, affinity * s_neg, -affinity * s_pos)  # c [B, K, T]
@@ -134,6 +135,7 @@ def drifting_loss(
     temperatures: Sequence[float] = DEFAULT_TEMPERATURES,
     per_timestep: bool = False,
     axis_name: str | None = None,
+    affinity_floor: float = AFFINITY_FLOOR,
 ):
     """Drifting loss and diagnostics.
 
@@ -147,17 +149,23 @@ def drifting_loss(
       per_timestep: apply the estimator separately at every time step h on `[B, K, Da]` and average
         (the other variant found in public policy code); the default flattens to D = H * Da.
       axis_name: mapped axis over which the global means (scale S, lambda_tau) are taken.
+      affinity_floor: lower bound on every affinity (1e-3, DRIFTING.md; 0 = the paper's Algorithm 2).
+        With P = 1 and candidates tight compared with their distance to the positive, the floor gives
+        all K candidates the same pull (mean-seeking); without it the nearest candidate is pulled most
+        (mode-seeking). Measured on the bimodal toy task: see the README's notes on the method.
 
     Returns:
       (loss, info): info holds `scale` S, `sigma`, `lambda_sq` `[|R|]` (`[H, |R|]` per time step),
       `drift` V (shape of x) and `group_loss` `[B]` (mean of V^2 over K and D).
     """
     _validate(x, y_pos, y_neg, temperatures, per_timestep)
+    check_float("affinity_floor", affinity_floor, low=0.0)
+    affinity_floor = float(affinity_floor)
     temperatures = tuple(float(t) for t in temperatures)
     x = jnp.asarray(x)
     if per_timestep:
         def one_step(xh, yph, ynh):
-            return _flat_loss(xh, yph, ynh, weights, temperatures, axis_name)
+            return _flat_loss(xh, yph, ynh, weights, temperatures, axis_name, affinity_floor)
 
         yn = None if y_neg is None else jnp.moveaxis(jnp.asarray(y_neg), 2, 0)
         in_axes = (0, 0, None if yn is None else 0)
@@ -166,11 +174,12 @@ def drifting_loss(
         info["drift"] = jnp.moveaxis(info["drift"], 0, 2)
         info["group_loss"] = jnp.mean(info["group_loss"], axis=0)
         return jnp.mean(loss), info
-    return _flat_loss(x, y_pos, y_neg, weights, temperatures, axis_name)
+    return _flat_loss(x, y_pos, y_neg, weights, temperatures, axis_name, affinity_floor)
 
 
-def _flat_loss(x, y_pos, y_neg, weights, temperatures, axis_name):
-    drift, info = drift_field(x, y_pos, y_neg, weights=weights, temperatures=temperatures, axis_name=axis_name)
+def _flat_loss(x, y_pos, y_neg, weights, temperatures, axis_name, affinity_floor):
+    drift, info = drift_field(x, y_pos, y_neg, weights=weights, temperatures=temperatures, axis_name=axis_name,
+                              affinity_floor=affinity_floor)
     q = x.astype(jnp.float32) / info["sigma"]
     target = jax.lax.stop_gradient(q + drift)
     residual_sq = (q - target) ** 2

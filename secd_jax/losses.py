@@ -51,6 +51,7 @@ def secd_objective(
     per_timestep: bool = False,
     uniform_clock: bool = False,
     axis_name: str | None = None,
+    affinity_floor: float = drifting.AFFINITY_FLOOR,
 ):
     """The full objective for one batch.
 
@@ -72,11 +73,13 @@ def secd_objective(
     expert = jax.lax.stop_gradient(expert)
     if per_timestep:
         l_drift, info = drifting.drifting_loss(
-            actions, expert[:, None], temperatures=temperatures, per_timestep=True, axis_name=axis_name
+            actions, expert[:, None], temperatures=temperatures, per_timestep=True, axis_name=axis_name,
+            affinity_floor=affinity_floor,
         )
     else:
         l_drift, info = drifting.drifting_loss(
-            actions.reshape(b, k, h * da), expert.reshape(b, 1, h * da), temperatures=temperatures, axis_name=axis_name
+            actions.reshape(b, k, h * da), expert.reshape(b, 1, h * da), temperatures=temperatures, axis_name=axis_name,
+            affinity_floor=affinity_floor,
         )
     metrics = {
         "drift_loss": l_drift,

@@ -154,6 +154,30 @@ def test_lone_far_positive_gives_every_candidate_the_same_pull():
     assert pull[nearest] > np.median(pull)
 
 
+def test_without_the_affinity_floor_the_nearest_candidate_is_pulled_most():
+    """affinity_floor=0 (the paper's Algorithm 2) on a cluster 10x tighter than its distance to a lone
+    positive: the candidate nearest the positive gets by far the largest pull (mode-seeking); with the
+    default floor every candidate gets a large pull towards it (mean-seeking: nothing is left behind
+    for another mode). Negative floors are refused."""
+    key = jax.random.PRNGKey(3)
+    k, d = 8, 32
+    y_pos = jnp.full((1, 1, d), 1.0)
+    cluster = 0.1 * jax.random.normal(key, (1, k, d))
+    to_pos = np.asarray(y_pos[0] - cluster[0])
+    nearest = int(np.argmin(np.linalg.norm(to_pos, axis=1)))
+    pulls = {}
+    for floor in (drifting.AFFINITY_FLOOR, 0.0):
+        v = np.asarray(drifting.drift_field(cluster, y_pos, affinity_floor=floor)[0][0])
+        pulls[floor] = np.sum(v * to_pos, axis=1) / np.linalg.norm(to_pos, axis=1)
+    floored, free = pulls[drifting.AFFINITY_FLOOR], pulls[0.0]
+    assert np.min(floored) > 0.3 * np.max(floored) > 0
+    assert np.argmax(free) == nearest and free[nearest] > 1.5 * np.median(free)
+    loss, _ = drifting.drifting_loss(cluster, y_pos, affinity_floor=0.0)
+    assert np.isfinite(float(loss))
+    with pytest.raises(ValueError, match="affinity_floor"):
+        drifting.drifting_loss(cluster, y_pos, affinity_floor=-1e-3)
+
+
 def test_per_timestep_variant():
     x = jax.random.normal(jax.random.PRNGKey(8), (3, 4, 5, 2))
     y = jax.random.normal(jax.random.PRNGKey(9), (3, 1, 5, 2))

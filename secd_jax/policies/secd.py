@@ -43,6 +43,9 @@ class SECDConfig:
     num_curve_samples: J (None = H).
     temperatures: drifting kernel temperatures.
     per_timestep_drift: the per-time-step drifting variant instead of the flattened one.
+    affinity_floor: the drifting estimator's affinity floor (1e-3 as DRIFTING.md; 0 = the paper's
+      Algorithm 2). On the bimodal toy task the floor made SECD mean-seeking and 0 mode-seeking
+      (one mode per run); see the README's notes on the method.
     curve_head_init: 'zero' (the paper: the initial curve is 0 for every latent) or 'default' (PyTorch's
       Linear init, as DP's output conv): with a zero curve every candidate starts identical, so the
       drifting field's repulsion between candidates starts at zero too (see the note in the README).
@@ -61,6 +64,7 @@ class SECDConfig:
     num_curve_samples: int | None = None
     temperatures: tuple[float, ...] = drifting.DEFAULT_TEMPERATURES
     per_timestep_drift: bool = False
+    affinity_floor: float = drifting.AFFINITY_FLOOR
     curve_head_init: str = "zero"
     network: NetworkConfig = NetworkConfig()
 
@@ -82,6 +86,7 @@ class SECDConfig:
         V.check_float("SECDConfig.eta", self.eta, low=0.0)
         V.check_float("SECDConfig.lambda_clock", self.lambda_clock, low=0.0)
         V.check_float("SECDConfig.lambda_curve", self.lambda_curve, low=0.0)
+        V.check_float("SECDConfig.affinity_floor", self.affinity_floor, low=0.0)
         temps = tuple(self.temperatures)
         if not temps:
             raise ValueError("SECDConfig.temperatures must be non-empty")
@@ -185,6 +190,7 @@ def make(cfg: SECDConfig, obs_spec: Any, action_dim: int) -> Policy:
             temperatures=cfg.temperatures,
             per_timestep=cfg.per_timestep_drift,
             uniform_clock=not cfg.learned_clock,
+            affinity_floor=cfg.affinity_floor,
         )
         if "phi" in out:
             metrics["clock_min_increment"] = jnp.min(jnp.diff(out["phi"], axis=-1))
