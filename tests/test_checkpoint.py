@@ -15,7 +15,7 @@ import pytest
 from secd_jax import checkpoint, config as config_lib, toy, train
 from secd_jax.policies import NetworkConfig, SECDConfig, secd
 
-NET = NetworkConfig(down_dims=(8, 16), embed_dim=8, n_groups=4)
+NET = NetworkConfig(down_dims=(8,), embed_dim=8, n_groups=4)  # one level: XLA:CPU compiles dominate here
 POLICY = secd.make(SECDConfig(variant="D", num_candidates=2, network=NET), {"state": (2,)}, 2)
 CFG = train.TrainConfig(steps=2000, batch_size=4, steps_per_iter=500, lr=1e-3, warmup=100, seeds=1)
 SAMPLER = toy.sampler(4)

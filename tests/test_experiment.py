@@ -1,0 +1,94 @@
+"""The main job end to end through the CLI: the quickstart's settings, shrunk to fit CI, on Cup Place.
+
+`secd train` generates expert demonstrations, trains SECD-D (the quickstart's network, K = 8), evaluates
+in closed loop and writes the run directory; `secd eval` re-evaluates a checkpoint; a resume with a
+different task is refused without touching anything.
+
+Shrunk for a 2-core CPU: 32 demonstrations, 800 steps of batch 32 at lr 3e-3, 32 evaluation episodes,
+and the cup and coaster start regions narrowed from 12 x 24 cm to 2 x 2 cm (the policy has to learn
+the grasp-carry-place-release sequence, not to generalise over the table from 32 demonstrations).
+Measured with these settings on the 2-core dev machine: 6/32 successes at step 800 (Wilson 95% CI
+[0.09, 0.35]; 1/32 at step 400; an earlier build gave 0, 2, 5 and 8 of 32 at steps 200-800). The
+threshold below, >= 3/32, sits under that interval's lower end; a broken pipeline (no learning, wrong
+normaliser, misaligned windows) gives 0. Only the final step is evaluated (CI time).
+"""
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+from secd_jax import checkpoint, cli, tensorboard
+
+SHRUNK = [
+    "--task.num_demos=32",
+    "--task.env.cup_region=(-0.09,-0.07,-0.01,0.01)",
+    "--task.env.coaster_region=(0.15,0.17,-0.01,0.01)",
+    "--train.steps=800",
+    "--train.steps_per_iter=100",
+    "--train.lr=3e-3",
+    "--eval.num_episodes=32",
+    "--run.eval_every=8",
+    "--run.checkpoint_every=4",
+    "--run.videos=0",
+    "--run.progress=false",
+]
+MIN_SUCCESSES = 3
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("quickstart")
+    assert cli.main(["train", f"--run.out_dir={out}", *SHRUNK]) == 0
+    return out
+
+
+def test_shrunk_quickstart_learns_cup_place(run_dir):
+    results = json.loads((run_dir / "results.json").read_text())
+    final = results["final_eval"][0]
+    assert results["task"] == "cup_place" and results["policy"] == "secd-D" and results["steps"] == 800
+    assert results["skipped_updates"] == [0]
+    assert final["episodes"] == 32
+    assert final["successes"] >= MIN_SUCCESSES, f"{final['successes']}/32 successes after 800 steps: {final}"
+    lo, hi = final["success_ci95"]
+    assert lo <= final["success_rate"] <= hi
+    assert final["policy_calls_mean"] == pytest.approx(np.ceil(final["mean_length"] / 8), abs=1.0)
+
+
+def test_run_directory_holds_metrics_checkpoints_and_tensorboard(run_dir):
+    rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    train_rows = [r for r in rows if r["kind"] == "train"]
+    evals = [r for r in rows if r["kind"] == "eval"]
+    assert [r["step"] for r in train_rows] == list(range(100, 801, 100))
+    assert [r["step"] for r in evals] == [800]
+    assert all(np.isfinite(r["loss"][0]) for r in train_rows)
+    scalars = tensorboard.read_scalars(run_dir / "tensorboard" / "seed_0")
+    assert [s for s, _ in scalars["train/loss"]] == list(range(100, 801, 100))
+    np.testing.assert_allclose([v for _, v in scalars["train/loss"]], [r["loss"][0] for r in train_rows], rtol=1e-6)
+    assert [s for s, _ in scalars["eval/success_rate"]] == [800]
+    assert checkpoint.latest(run_dir).name == "ckpt_00000800.npz"
+    for name in ("config.json", "normalizers.json", "best.npz", "results.json", "demos.hdf5"):
+        assert (run_dir / name).exists(), name
+
+
+def test_secd_eval_reproduces_the_final_evaluation(run_dir, tmp_path):
+    """Same checkpoint, same fixed episode seeds: `secd eval` gives the run's final evaluation exactly."""
+    out = tmp_path / "eval.json"
+    assert cli.main(["eval", "--checkpoint", str(run_dir / "ckpt_00000800.npz"), "--json", str(out)]) == 0
+    got = json.loads(out.read_text())
+    final = json.loads((run_dir / "results.json").read_text())["final_eval"][0]
+    for key in ("episodes", "successes", "mean_length", "policy_calls_mean"):
+        assert got[key] == final[key], key
+    with pytest.raises(SystemExit, match="only eval"):
+        cli.main(["eval", "--checkpoint", str(run_dir / "best.npz"), "--train.steps=5"])
+
+
+def test_resume_with_another_task_is_refused_and_nothing_is_written(run_dir):
+    before = {p.name: os.stat(p).st_mtime_ns for p in run_dir.iterdir() if p.is_file()}
+    with pytest.raises(ValueError, match="config changed"):
+        cli.main(["train", f"--run.out_dir={run_dir}", *SHRUNK, "--task.name=conveyor_cup", "--run.resume=true"])
+    with pytest.raises(ValueError, match="already holds a run"):
+        cli.main(["train", f"--run.out_dir={run_dir}", *SHRUNK])
+    after = {p.name: os.stat(p).st_mtime_ns for p in run_dir.iterdir() if p.is_file()}
+    assert after == before
