@@ -16,6 +16,9 @@ Variant names: {float32|bfloat16}/{xla|im2col}[/split][/bf16params]
   split        UNetConfig.split_skip: no skip concatenation in the up path (weight slices; same numbers)
   bf16params   training only: parameters, AdamW moments and EMA STORED in bfloat16 (no float32 master
                copy: different optimiser numerics, a speed probe, not a recommended setting)
+  scan         training only: the trainer's own `make_iteration`, SCAN_STEPS steps in one lax.scan per
+               call (one dispatch and one wait per 20 steps, as `secd train` runs); ms = call time / 20.
+               Without it every step is its own jitted call, waited for (the launch-bound worst case).
 Every variant uses fuse_film (one matrix product for all FiLM projections; same numbers).
 PyTorch (reference, benchmarks/torch_unet.py = DP's ConditionalUnet1D, checked against the golden file),
 in its own child process: forward at batch 1 (eager and CUDA graph), a training step on 800 samples
@@ -37,6 +40,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import dataclasses
 import gzip
 import json
 import os
@@ -53,6 +57,7 @@ ROOT = pathlib.Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 OBS_DIM, ACTION_DIM, H = 23, 10, 16
+SCAN_STEPS = 20  # training steps per call for the '/scan' variants (the trainer's lax.scan)
 
 # XLA_FLAGS per set. XLA's GPU defaults (debug_options_flags.cc) already enable command buffers (CUDA
 # graphs) for FUSION, CUBLAS, CUBLASLT, CUSTOM_CALL and CUDNN with xla_gpu_graph_min_graph_size=5.
@@ -76,7 +81,8 @@ DEFAULT_PLAN = {
                   "bfloat16/im2col/bf16params"],
         "profile": ["sample:bfloat16/im2col", "train:bfloat16/im2col", "train:float32/xla"],
     },
-    "cmdbuf_min1": {"sample": ["float32/im2col", "bfloat16/im2col"], "train": ["float32/im2col", "bfloat16/im2col"]},
+    "cmdbuf_min1": {"sample": ["float32/im2col", "bfloat16/im2col"],
+                    "train": ["float32/im2col", "bfloat16/im2col", "float32/im2col/scan", "bfloat16/im2col/scan"]},
     "no_cmdbuf": {"sample": ["float32/im2col", "bfloat16/im2col"], "train": []},
     "triton_gemm_any": {"sample": ["bfloat16/im2col"], "train": ["bfloat16/im2col"]},
 }
@@ -188,12 +194,15 @@ def profile_calls(fn, n: int, trace_dir: str) -> dict:
 def _parse_variant(name: str) -> dict:
     parts = name.split("/")
     if len(parts) < 2 or parts[0] not in ("float32", "bfloat16") or parts[1] not in ("xla", "im2col"):
-        raise ValueError(f"variant {name!r}: expected {{float32|bfloat16}}/{{xla|im2col}}[/split][/bf16params]")
+        raise ValueError(f"variant {name!r}: expected {{float32|bfloat16}}/{{xla|im2col}}[/split][/bf16params][/scan]")
     extra = set(parts[2:])
-    bad = extra - {"split", "bf16params"}
+    bad = extra - {"split", "bf16params", "scan"}
     if bad:
         raise ValueError(f"variant {name!r}: unknown options {sorted(bad)}")
-    return {"dtype": parts[0], "impl": parts[1], "split": "split" in extra, "bf16params": "bf16params" in extra}
+    if "scan" in extra and "bf16params" in extra:
+        raise ValueError(f"variant {name!r}: 'scan' times the trainer's own iteration, which has no bf16params mode")
+    return {"dtype": parts[0], "impl": parts[1], "split": "split" in extra, "bf16params": "bf16params" in extra,
+            "scan": "scan" in extra}
 
 
 def _policy(v: dict, widths: tuple[int, ...]):
@@ -274,8 +283,18 @@ def jax_child(plan: dict, quick: bool, trace_root: str, widths: tuple[int, ...])
                     # keep the stored dtypes (the update fuses the final convert)
                     new, m = base_step(s, b)
                     return jax.tree.map(lambda a, ref: a.astype(ref.dtype), new, s), m
+            elif v["scan"]:
+                # The trainer's own iteration: SCAN_STEPS steps in one lax.scan (one dispatch, one wait),
+                # as `secd train` runs them; the batch is passed as `data` and returned by the sampler.
+                iteration = train.make_iteration(
+                    pol, dataclasses.replace(tcfg, steps_per_iter=SCAN_STEPS), lambda data, _key: data)
+
+                def step_fn(s, b):
+                    new, metrics = iteration(s, b)
+                    return new, jax.tree.map(lambda x: x[-1], metrics)
             else:
                 step_fn = base_step
+            per_call = SCAN_STEPS if v["scan"] else 1
             step = jax.jit(step_fn, donate_argnums=(0,))
             t0 = time.perf_counter()
             compiled = step.lower(state, batch).compile()
@@ -291,11 +310,12 @@ def jax_child(plan: dict, quick: bool, trace_root: str, widths: tuple[int, ...])
                 jax.block_until_ready(holder[0].step)
 
             n_tr = 20 if quick else 50
-            ms = _median_ms(run, n_tr, warmup=5)
-            ms2 = _median_ms(run, n_tr, warmup=0)
+            n_tr = n_tr if per_call == 1 else max(5, 2 * n_tr // per_call)
+            ms = _median_ms(run, n_tr, warmup=5 if per_call == 1 else 1) / per_call
+            ms2 = _median_ms(run, n_tr, warmup=0) / per_call
             best = min(ms, ms2)
             r = {"ms": best, "ms_runs": [ms, ms2], "samples_per_s": 800 / (best / 1e3), "compile_s": compile_s,
-                 "loss_finite": bool(jnp.isfinite(m["loss"])), "hlo": hlo}
+                 "steps_per_call": per_call, "loss_finite": bool(jnp.isfinite(m["loss"])), "hlo": hlo}
             if f"train:{name}" in profiles:
                 try:
                     r["profile"] = profile_calls(run, 5, os.path.join(trace_root, "t_" + name.replace("/", "_")))
@@ -352,18 +372,29 @@ def torch_child(quick: bool) -> dict:
     target = torch.randn_like(xb)
     opt = torch.optim.AdamW(model.parameters(), lr=1e-4, betas=(0.95, 0.999), weight_decay=1e-6)
 
-    def step(autocast):
+    def step(autocast, wait=True):
         with torch.autocast("cuda", dtype=torch.bfloat16, enabled=autocast):
             loss = torch.nn.functional.mse_loss(model(xb, tb, cb).float(), target)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
+        if wait:
+            torch.cuda.synchronize()
+
+    def loop(autocast):
+        # SCAN_STEPS steps queued back to back, one wait: the counterpart of the JAX '/scan' variants
+        for _ in range(SCAN_STEPS):
+            step(autocast, wait=False)
         torch.cuda.synchronize()
 
     nt = 20 if quick else 50
     out["train_step_800_eager_float32_ms"] = _median_ms(lambda: step(False), nt, warmup=5)
     out["train_step_800_eager_bf16_autocast_ms"] = _median_ms(lambda: step(True), nt, warmup=5)
     out["train_step_800_eager_float32_ms_rerun"] = _median_ms(lambda: step(False), nt, warmup=2)
+    nl = 3 if quick else 5
+    out[f"train_step_800_eager_float32_ms_loop{SCAN_STEPS}"] = _median_ms(lambda: loop(False), nl, warmup=1) / SCAN_STEPS
+    out[f"train_step_800_eager_bf16_autocast_ms_loop{SCAN_STEPS}"] = (
+        _median_ms(lambda: loop(True), nl, warmup=1) / SCAN_STEPS)
     return out
 
 
@@ -417,11 +448,20 @@ def ratios_from(result: dict) -> dict:
                     best["sample"] = (f"{fs}:{name}", r["median_ms"])
         for name, r in res.get("train_step", {}).items():
             if "ms" in r:
-                out[f"{fs}:train:{name}"] = {"throughput_vs_torch_eager_float32": tf32 / r["ms"],
-                                             "throughput_vs_torch_bf16_autocast": tbf / r["ms"]}
+                # a scanned JAX step is compared with torch steps queued the same way (one wait per
+                # SCAN_STEPS steps) when the torch child measured that; per-step waits otherwise
+                ref32, refbf, ref = tf32, tbf, "per-step wait"
+                loop32 = t.get(f"train_step_800_eager_float32_ms_loop{SCAN_STEPS}")
+                if name.endswith("/scan") and loop32:
+                    ref32, refbf = loop32, t[f"train_step_800_eager_bf16_autocast_ms_loop{SCAN_STEPS}"]
+                    ref = f"torch loop of {SCAN_STEPS} steps, one wait"
+                out[f"{fs}:train:{name}"] = {"throughput_vs_torch_eager_float32": ref32 / r["ms"],
+                                             "throughput_vs_torch_bf16_autocast": refbf / r["ms"],
+                                             "torch_reference": ref}
                 k = "train_float32" if name.startswith("float32") else "train_bfloat16"
-                if r["ms"] < best[k][1] and "bf16params" not in name:
-                    best[k] = (f"{fs}:{name}", r["ms"])
+                if r["ms"] * tf32 / ref32 < best[k][1] and "bf16params" not in name:
+                    # ranked by throughput ratio (the JAX time expressed against the per-step torch time)
+                    best[k] = (f"{fs}:{name}", r["ms"] * tf32 / ref32, r["ms"], ref32)
     summary = {}
     if best["sample"][0]:
         summary["sample_best"] = {"variant": best["sample"][0], "ms": best["sample"][1], "target_ms": 0.3,
@@ -429,9 +469,10 @@ def ratios_from(result: dict) -> dict:
                                   "vs_torch_cuda_graph": t["forward_batch1_cuda_graph_ms"] / best["sample"][1]}
     for k, target in (("train_float32", 2.5), ("train_bfloat16", 4.0)):
         if best[k][0]:
-            x = tf32 / best[k][1]
-            summary[k + "_best"] = {"variant": best[k][0], "ms": best[k][1], "throughput_vs_torch_eager_float32": x,
-                                    "target": target, "met": x >= target}
+            _, _, ms, ref32 = best[k]
+            x = ref32 / ms
+            summary[k + "_best"] = {"variant": best[k][0], "ms": ms, "torch_eager_float32_ms": ref32,
+                                    "throughput_vs_torch_eager_float32": x, "target": target, "met": x >= target}
     out["summary"] = summary
     return out
 
