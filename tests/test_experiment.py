@@ -4,13 +4,14 @@
 in closed loop and writes the run directory; `secd eval` re-evaluates a checkpoint; a resume with a
 different task is refused without touching anything.
 
-Shrunk for a 2-core CPU: 32 demonstrations, 800 steps of batch 32 at lr 3e-3, 32 evaluation episodes,
-and the cup and coaster start regions narrowed from 12 x 24 cm to 2 x 2 cm (the policy has to learn
-the grasp-carry-place-release sequence, not to generalise over the table from 32 demonstrations).
-Measured with these settings on the 2-core dev machine: 6/32 successes at step 800 (Wilson 95% CI
-[0.09, 0.35]; 1/32 at step 400; an earlier build gave 0, 2, 5 and 8 of 32 at steps 200-800). The
-threshold below, >= 3/32, sits under that interval's lower end; a broken pipeline (no learning, wrong
-normaliser, misaligned windows) gives 0. Only the final step is evaluated (CI time).
+Shrunk for a 2-core CPU: 32 demonstrations, 800 steps of batch 32 at lr 3e-3 with K = 4 candidates,
+32 evaluation episodes, and the cup and coaster start regions narrowed from 12 x 24 cm to 2 x 2 cm (the
+policy has to learn the grasp-carry-place-release sequence, not to generalise over the table from 32
+demonstrations). Measured with these settings on the 2-core dev machine: 7/32 successes at step 800
+(Wilson 95% CI [0.11, 0.39]); with K = 8 6/32 (1/32 at step 400; an earlier build 0, 2, 5 and 8 of 32
+at steps 200-800). The threshold below, >= 3/32, sits under those intervals' lower ends; a broken
+pipeline (no learning, wrong normaliser, misaligned windows) gives 0. Only the final step is evaluated
+and K is 4 to keep the file near 3 minutes on CI.
 """
 
 import json
@@ -28,6 +29,7 @@ SHRUNK = [
     "--train.steps=800",
     "--train.steps_per_iter=100",
     "--train.lr=3e-3",
+    "--policy.num_candidates=4",
     "--eval.num_episodes=32",
     "--run.eval_every=8",
     "--run.checkpoint_every=4",
