@@ -132,12 +132,26 @@ def _seed_params(state: train.TrainState, s: int):
     return jax.tree.map(lambda x: x[s], state.ema.params)
 
 
+def resume_differences(saved: dict[str, Any], current: dict[str, Any]) -> list[str]:
+    """Dotted keys of the state-shaping sections (config.STATE_SECTIONS) that differ between a saved run's
+    config and the current one (both `config.to_dict` views).
+
+    The saved config is read back through `from_dict` first, so a setting added to the code after the
+    run was saved counts as its default: only a current value that differs from that default blocks.
+    """
+    try:
+        saved = config_lib.to_dict(config_lib.from_dict(saved))
+    except (ValueError, TypeError):
+        pass  # a config this build cannot rebuild: compare it as stored
+    return checkpoint.config_differences({k: saved.get(k) for k in config_lib.STATE_SECTIONS},
+                                         {k: current[k] for k in config_lib.STATE_SECTIONS})
+
+
 def run(cfg: config_lib.ExperimentConfig) -> dict[str, Any]:
     """Train and evaluate; returns the results dict (also written to run_dir/results.json)."""
     run_dir = pathlib.Path(cfg.run.out_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     cfg_dict = config_lib.to_dict(cfg)
-    state_cfg = {k: cfg_dict[k] for k in config_lib.STATE_SECTIONS}
     previous = checkpoint.latest(run_dir)
     if previous is not None and not cfg.run.resume:
         raise ValueError(
@@ -146,7 +160,7 @@ def run(cfg: config_lib.ExperimentConfig) -> dict[str, Any]:
         )
     if previous is not None:
         previous_arrays, meta = checkpoint.load(previous)
-        diffs = checkpoint.config_differences({k: meta["config"].get(k) for k in config_lib.STATE_SECTIONS}, state_cfg)
+        diffs = resume_differences(meta["config"], cfg_dict)
         if diffs:
             raise ValueError(f"cannot resume {run_dir}: the config changed in {diffs}; these settings shape the trained state")
 

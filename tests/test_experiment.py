@@ -94,3 +94,20 @@ def test_resume_with_another_task_is_refused_and_nothing_is_written(run_dir):
         cli.main(["train", f"--run.out_dir={run_dir}", *SHRUNK])
     after = {p.name: os.stat(p).st_mtime_ns for p in run_dir.iterdir() if p.is_file()}
     assert after == before
+
+
+def test_a_setting_added_after_a_run_was_saved_counts_as_its_default():
+    """Resuming a run saved before `policy.affinity_floor` existed: the missing key is read as its
+    default (no difference); a current value other than that default still blocks the resume."""
+    import dataclasses
+
+    from secd_jax import config as config_lib, experiment
+
+    cfg = config_lib.preset("cup_place")
+    saved = config_lib.to_dict(cfg)
+    del saved["policy"]["affinity_floor"]
+    assert experiment.resume_differences(saved, config_lib.to_dict(cfg)) == []
+    changed = dataclasses.replace(cfg, policy=dataclasses.replace(cfg.policy, affinity_floor=0.0))
+    assert experiment.resume_differences(saved, config_lib.to_dict(changed)) == ["policy.affinity_floor"]
+    other_task = config_lib.to_dict(config_lib.preset("conveyor_cup"))
+    assert "task.name" in experiment.resume_differences(saved, other_task)
