@@ -66,7 +66,8 @@ def _print_results(results: dict, run_dir: pathlib.Path) -> None:
               f"{[v for k, v in rep.items() if k.startswith('final')][0]:.3f}")
     media = results.get("media", {})
     if media:
-        print(f"clock plot: {media['clock_plot']}")
+        if "clock_plot" in media:
+            print(f"clock plot: {media['clock_plot']}")
         for v in media.get("videos", []):
             print(f"video: {v} (contact sheet {pathlib.Path(v).with_suffix('.png')})")
         if "video_error" in media:
@@ -94,11 +95,12 @@ def cmd_eval(argv: list[str]) -> int:
     cfg = config_lib.apply_overrides(cfg, overrides)
     if not 0 <= args.seed_index < cfg.train.seeds:
         raise SystemExit(f"secd eval: --seed-index must lie in [0, {cfg.train.seeds - 1}]")
-    env, policy, _, _, planner, _ = experiment.prepare(cfg, path.parent)
-    state = experiment.restore_state(arrays, policy, cfg.train, where=str(path))
+    # The run's own normalisers travel inside the checkpoint: no demonstrations file is read here.
+    prep = experiment.prepare_eval(cfg, experiment.normalizers_from_checkpoint(arrays, where=str(path)))
+    state = experiment.restore_state(arrays, prep.policy, cfg.train, where=str(path))
     params = jax.tree.map(lambda x: x[args.seed_index], state.ema.params)
-    rollout = evaluate.make_rollout(env, planner, cfg.eval)
-    summary = evaluate.summarize(rollout(params, evaluate.episode_keys(cfg.eval)))
+    rollout = evaluate.make_rollout(prep.env, prep.planner, cfg.eval)
+    summary = experiment.evaluation_summary(prep, rollout(params, evaluate.episode_keys(cfg.eval)))
     summary["checkpoint"] = str(path)
     summary["step"] = meta["step"]
     print(json.dumps(summary, indent=1))

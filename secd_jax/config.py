@@ -26,7 +26,14 @@ from secd_jax.train import TrainConfig
 class TaskConfig:
     """name: registered env; env: env config overrides as (field, value) pairs; demos: HDF5 path
     (None = generate `num_demos` expert demonstrations into the run directory); obs_keys: obs fields the
-    policy sees (None = every field of the env's observation, in its order)."""
+    policy sees (None = every field of the env's observation, in its order).
+
+    obs_min_range / action_min_range: the range floor of the min-max normalisers (`normalizer.fit`'s
+    min_range, in the data's units: metres, m/s, rotation-matrix entries, gripper closure). A dimension
+    that barely varies in the demonstrations (the TCP rotation entries, which the experts hold fixed and
+    contact jitters by ~1e-3) would otherwise be scaled by ~2000, so that a milliradian of tilt in
+    closed loop drives the policy's input far outside its training range; 0 = Diffusion Policy's rule.
+    """
 
     name: str = "cup_place"
     env: tuple[tuple[str, Any], ...] = ()
@@ -34,12 +41,16 @@ class TaskConfig:
     num_demos: int = 100
     demo_seed: int = 0
     obs_keys: tuple[str, ...] | None = None
+    obs_min_range: float = 0.05
+    action_min_range: float = 0.05
 
     def __post_init__(self):
         if isinstance(self.env, Mapping):
             object.__setattr__(self, "env", tuple(sorted(self.env.items())))
         object.__setattr__(self, "env", tuple(tuple(p) for p in self.env))
         V.check_int("task.num_demos", self.num_demos, min_value=1)
+        V.check_float("task.obs_min_range", self.obs_min_range, low=0.0)
+        V.check_float("task.action_min_range", self.action_min_range, low=0.0)
         if self.obs_keys is not None:
             object.__setattr__(self, "obs_keys", tuple(self.obs_keys))
 
@@ -174,7 +185,8 @@ def replace_path(cfg: Any, path: Sequence[str], value: Any, full: str) -> Any:
 
 
 def apply_overrides(cfg: ExperimentConfig, overrides: Sequence[str]) -> ExperimentConfig:
-    """Apply 'a.b.c=value' strings in order. `policy_name=X` first swaps in X's default config."""
+    """Apply 'a.b.c=value' strings in order. `policy_name=X` first swaps in X's default config and the
+    method's own training defaults (`registry.train_defaults`); the other overrides then apply on top."""
     items = []
     for item in overrides:
         if "=" not in item:
@@ -185,7 +197,8 @@ def apply_overrides(cfg: ExperimentConfig, overrides: Sequence[str]) -> Experime
         if key == "policy_name":
             from secd_jax.policies import registry
 
-            cfg = dataclasses.replace(cfg, policy_name=text, policy=registry.default_config(text, like=cfg.policy))
+            cfg = dataclasses.replace(cfg, policy_name=text, policy=registry.default_config(text, like=cfg.policy),
+                                      train=dataclasses.replace(cfg.train, **registry.train_defaults(text)))
     for key, text in items:
         if key == "policy_name":
             continue

@@ -9,7 +9,7 @@ It keeps the n_obs_steps observation history, calls the policy when its queue of
 (ONE network evaluation per chunk), and executes `n_execute` (8) of the `horizon` (16) commands,
 starting at plan index n_obs_steps - 1 (the chunk's step aligned with the newest observation, as in
 Diffusion Policy). `last_clock` holds the predicted clock phi `[H]` of the current chunk for
-inspection. The closed-loop evaluator (`secd_jax.evaluate`) does the same inside one compiled scan.
+inspection (None for families without a clock). The closed-loop evaluator (`secd_jax.evaluate`) does the same inside one compiled scan.
 """
 
 from __future__ import annotations
@@ -21,8 +21,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from secd_jax import normalizer
 from secd_jax._validate import check_finite, check_int
+from secd_jax.evaluate import policy_planner  # the evaluator's planner: one home for obs -> chunk
 from secd_jax.policies.base import Policy
 
 
@@ -55,12 +55,8 @@ class ChunkedController:
         self.last_chunk: np.ndarray | None = None
         self.num_policy_calls = 0
 
-        def plan(params, history, key):
-            obs = normalizer.normalize(obs_norm, history)[None]  # [1, n_obs, Do]
-            actions, phi = policy.sample_fn(params, obs, key, return_clock=True)
-            return normalizer.unnormalize(action_norm, actions[0]), phi[0]
-
-        self._plan = jax.jit(plan)
+        planner = policy_planner(policy, obs_norm, action_norm)
+        self._plan = jax.jit(lambda params, history, key: planner(params, history, None, key))
 
     def reset(self) -> None:
         """Start an episode: history and action queue are emptied (the next obs is repeated)."""
@@ -85,7 +81,8 @@ class ChunkedController:
         if not self._queue:
             self._key, sub = jax.random.split(self._key)
             chunk, phi = self._plan(self.params, jnp.asarray(np.stack(self._history)), sub)
-            self.last_chunk, self.last_clock = np.asarray(chunk), np.asarray(phi)
+            self.last_chunk = np.asarray(chunk)
+            self.last_clock = None if phi is None else np.asarray(phi)  # families without a clock: None
             self.num_policy_calls += 1
             self._queue.extend(self.last_chunk[self.start_index : self.start_index + self.n_execute])
         return self._queue.popleft()

@@ -14,8 +14,16 @@ skipped. This models a policy whose computation takes d control periods; it need
 start + d + n_execute <= H.
 
 A planner is `planner(params, history [n_obs, Do] raw obs, env_state, key) -> (chunk [H, Da] raw
-actions, phi [H])`; `policy_planner` wraps a trained policy with its normalisers, `expert_planner` a
-scripted expert (n_execute = 1, for checking the evaluator against the expert's own success rate).
+actions, phi [H] or None)`: phi is the predicted execution clock of methods that have one (SECD C/D),
+None for every other family. `policy_planner` wraps a trained policy with its normalisers.
+`expert_planner` wraps a closed-loop scripted expert: it has a `step_fn(state, key) -> action` that the
+rollout calls at EVERY control step instead of reading a chunk, so the expert runs through the same
+evaluator (same episodes, lengths, termination and n_execute cadence) as the policies it is compared
+with.
+
+Besides success, every rollout records per episode the element-wise min and max of the raw
+observations it saw (`obs_min` / `obs_max` [E, Do]), so callers can compare the closed-loop range of
+each normalised input with the training range (`obs_range_report`).
 """
 
 from __future__ import annotations
@@ -64,8 +72,12 @@ def policy_planner(policy: Policy, obs_norm: Mapping, action_norm: Mapping) -> P
 
     def plan(params, history, _state, key):
         obs = normalizer.normalize(obs_norm, history)[None]
-        actions, phi = policy.sample_fn(params, obs, key, return_clock=True)
-        return normalizer.unnormalize(action_norm, actions[0]), phi[0]
+        if policy.has_clock:
+            actions, phi = policy.sample_fn(params, obs, key, return_clock=True)
+            phi = phi[0]
+        else:  # families without an execution clock return actions only
+            actions, phi = policy.sample_fn(params, obs, key), None
+        return normalizer.unnormalize(action_norm, actions[0]), phi
 
     plan.horizon = policy.horizon
     plan.n_obs_steps = policy.n_obs_steps
@@ -73,13 +85,19 @@ def policy_planner(policy: Policy, obs_norm: Mapping, action_norm: Mapping) -> P
 
 
 def expert_planner(expert: Callable[[Any, jax.Array], jax.Array], n_obs_steps: int = 2) -> Planner:
-    """A closed-loop scripted expert `expert(state, key) -> action` as a one-step planner."""
+    """A closed-loop scripted expert `expert(state, key) -> action [Da]` as a planner.
 
-    def plan(_params, _history, state, key):
-        return expert(state, key)[None], jnp.zeros((1,), jnp.float32)
+    The rollout calls `plan.step_fn` at every control step (the expert re-plans from the true state each
+    step, as it did when the demonstrations were recorded), so any `n_execute` works; the chunk call
+    itself is never made.
+    """
 
-    plan.horizon = 1
+    def plan(_params, _history, _state, _key):
+        raise TypeError("expert_planner is stepped through step_fn by make_rollout")
+
+    plan.horizon = None  # no chunk: any n_execute / inference_delay
     plan.n_obs_steps = n_obs_steps
+    plan.step_fn = expert
     return plan
 
 
@@ -89,14 +107,16 @@ def make_rollout(
     """rollout(params, keys [E, 2]) -> per-episode results (jitted, vmapped over episodes).
 
     Results: success [E] bool, length [E] int32 (control steps until done), policy_calls [E] int32,
-    phi [E, n_chunks, H], and the env's final `info` entries named in info_keys that it has
+    obs_min / obs_max [E, Do] (raw observations seen while the episode was live), phi [E, n_chunks, H]
+    (planners with a clock only), and the env's final `info` entries named in info_keys that it has
     (conveyor: active / delivered / failed [E, N], is_pair [E]); with record_qpos, states [E, T, S]
     (qpos, qvel, mocap_pos after each step: what `envs.render.render_states` replays).
     """
     horizon, n_obs = planner.horizon, planner.n_obs_steps
-    start = n_obs - 1 if horizon > 1 else 0
+    step_fn = getattr(planner, "step_fn", None)
+    start = n_obs - 1 if step_fn is None else 0
     n_exec, delay = cfg.n_execute, cfg.inference_delay
-    if start + delay + n_exec > horizon:
+    if step_fn is None and start + delay + n_exec > horizon:
         raise ValueError(
             f"plan index {start} + inference_delay {delay} + n_execute {n_exec} must be <= the chunk horizon {horizon}"
         )
@@ -111,34 +131,65 @@ def make_rollout(
         steps = jnp.zeros((), jnp.int32)
 
         def chunk_body(carry, k):
-            state, hist, steps, calls = carry
+            state, hist, steps, calls, lo, hi = carry
             live = ~state.done & (steps < length)
-            chunk, phi = planner(params, hist[:n_obs], state, k)
-            actions = jax.lax.dynamic_slice_in_dim(chunk, start + delay, n_exec, axis=0)
+            if step_fn is None:
+                chunk, phi = planner(params, hist[:n_obs], state, k)
+                actions = jax.lax.dynamic_slice_in_dim(chunk, start + delay, n_exec, axis=0)
+            else:  # a closed-loop expert: one action per step from the current state
+                actions, phi = jax.random.split(k, n_exec), None
 
             def step_body(c, action):
-                state, hist, steps = c
+                state, hist, steps, lo, hi = c
+                if step_fn is not None:
+                    action = step_fn(state, action)
                 active = ~state.done & (steps < length)
                 nxt = env.step(state, action)
                 state = jax.tree.map(lambda a, b: jnp.where(active, a, b), nxt, state)
                 hist = jnp.where(active, jnp.concatenate([hist[1:], nxt.obs[None]], 0), hist)
+                lo = jnp.where(active, jnp.minimum(lo, nxt.obs), lo)
+                hi = jnp.where(active, jnp.maximum(hi, nxt.obs), hi)
                 out = None
                 if record_qpos:  # the renderer's state layout: qpos, qvel, mocap_pos
                     out = jnp.concatenate([state.data.qpos, state.data.qvel, env.mocap_pos(state).reshape(-1)])
-                return (state, hist, steps + active.astype(jnp.int32)), out
+                return (state, hist, steps + active.astype(jnp.int32), lo, hi), out
 
-            (state, hist, steps), qpos = jax.lax.scan(step_body, (state, hist, steps), actions)
-            return (state, hist, steps, calls + live.astype(jnp.int32)), (phi, qpos)
+            (state, hist, steps, lo, hi), qpos = jax.lax.scan(step_body, (state, hist, steps, lo, hi), actions)
+            return (state, hist, steps, calls + live.astype(jnp.int32), lo, hi), (phi, qpos)
 
-        carry = (state, hist, steps, jnp.zeros((), jnp.int32))
-        (state, _, steps, calls), (phi, qpos) = jax.lax.scan(chunk_body, carry, jax.random.split(k_run, n_chunks))
-        out = {"success": state.info["success"], "length": steps, "policy_calls": calls, "phi": phi}
+        carry = (state, hist, steps, jnp.zeros((), jnp.int32), state.obs, state.obs)
+        (state, _, steps, calls, lo, hi), (phi, qpos) = jax.lax.scan(chunk_body, carry, jax.random.split(k_run, n_chunks))
+        out = {"success": state.info["success"], "length": steps, "policy_calls": calls, "obs_min": lo, "obs_max": hi}
+        if phi is not None:
+            out["phi"] = phi
         out.update({k: state.info[k] for k in info_keys if k in state.info})
         if record_qpos:
             out["states"] = qpos.reshape((n_chunks * n_exec,) + qpos.shape[2:])[:length]
         return out
 
     return jax.jit(jax.vmap(episode, in_axes=(None, 0)))
+
+
+def obs_range_report(obs_min: Any, obs_max: Any, obs_norm: Mapping, names: list[str] | None = None,
+                     tol: float = 0.05) -> dict[str, Any]:
+    """Closed-loop range of each normalised policy input against the training range [-1, 1].
+
+    obs_min / obs_max [E, D]: per-episode raw extremes of the policy's inputs (rollout's obs_min/obs_max
+    restricted to the policy's observation fields); obs_norm: the run's observation normaliser.
+    Returns, per dimension, the largest |normalised value| seen and the fraction of episodes that left
+    [-1 - tol, 1 + tol]; `worst` names the dimension that went furthest.
+    """
+    lo = np.asarray(normalizer.normalize(obs_norm, np.asarray(obs_min, np.float32)))
+    hi = np.asarray(normalizer.normalize(obs_norm, np.asarray(obs_max, np.float32)))
+    lo, hi = np.minimum(lo, hi), np.maximum(lo, hi)  # a negative scale would swap them
+    peak = np.maximum(np.abs(lo), np.abs(hi))  # [E, D]
+    outside = (lo < -1 - tol) | (hi > 1 + tol)
+    names = names or [str(i) for i in range(peak.shape[-1])]
+    per_dim = {n: {"max_abs": float(peak[:, i].max()), "episodes_outside": float(outside[:, i].mean())}
+               for i, n in enumerate(names)}
+    worst = int(np.argmax(peak.max(axis=0)))
+    return {"per_dim": per_dim, "worst": names[worst], "worst_max_abs": float(peak[:, worst].max()),
+            "episodes_outside_any": float(outside.any(axis=-1).mean())}
 
 
 def episode_keys(cfg: EvalConfig, count: int | None = None) -> jax.Array:

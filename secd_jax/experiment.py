@@ -12,6 +12,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import pathlib
 import time
@@ -64,30 +65,88 @@ def obs_indices(env, keys: tuple[str, ...]) -> np.ndarray:
     return np.concatenate([np.arange(slices[k].start, slices[k].stop) for k in keys])
 
 
-def prepare(cfg: config_lib.ExperimentConfig, run_dir: pathlib.Path):
-    """Env, demonstrations, normalisers, device dataset, policy and the evaluator's rollout."""
+@dataclasses.dataclass(frozen=True)
+class Prepared:
+    """What a run (or an evaluation of one) is built from.
+
+    env, policy; planner: the evaluator's planner (raw env observations in, raw actions out);
+    normalizers: {"obs", "action"} NormParams; obs_keys: the env observation fields the policy sees and
+    obs_index [Do] their positions in the env's flat observation; dataset: the normalised device dataset
+    (None when prepared for evaluation only); info: data provenance (demos path, episode counts).
+    """
+
+    env: Any
+    policy: Any
+    planner: Any
+    normalizers: dict
+    obs_keys: tuple
+    obs_index: np.ndarray
+    dataset: Any = None
+    info: dict = dataclasses.field(default_factory=dict)
+
+
+def fit_normalizers(cfg: config_lib.ExperimentConfig, train_store) -> dict:
+    """The run's min-max normalisers, fitted on the training split with the task's range floors."""
+    return {
+        "obs": normalizer.fit(train_store.state_obs(), "limits", min_range=cfg.task.obs_min_range),
+        "action": normalizer.fit(train_store.actions, "limits", min_range=cfg.task.action_min_range),
+    }
+
+
+def normalizers_from_checkpoint(arrays, *, where: str) -> dict:
+    """The {"obs", "action"} normalisers stored inside a checkpoint's arrays (`checkpoint.load`)."""
+    out = {}
+    for name in ("obs", "action"):
+        prefix = f"normalizers/{name}/"
+        entry = {k[len(prefix):]: v for k, v in arrays.items() if k.startswith(prefix)}
+        if "scale" not in entry or "offset" not in entry:
+            raise ValueError(f"{where} holds no {name} normaliser (normalizers/{name}/scale and /offset)")
+        params = normalizer.NormParams({k: np.asarray(v) for k, v in entry.items()})
+        params["mode"] = "limits"
+        out[name] = params
+    return out
+
+
+def _build(cfg, env, normalizers: dict, keys: tuple, teacher=None):
+    """(policy, planner, obs_index) for the policy that sees env fields `keys` through `normalizers`."""
+    idx = obs_indices(env, tuple(keys))
+    obs_dim = int(len(idx))
+    for name, dim in (("obs", obs_dim), ("action", env.action_size)):
+        have = int(np.shape(normalizers[name]["scale"])[-1])
+        if have != dim:
+            raise ValueError(f"the run's {name} normaliser is {have}-D but {env.name} with obs_keys {list(keys)} needs {dim}-D")
+    obs_spec = {"state": (obs_dim,)}
+    kwargs = {} if teacher is None else {"teacher_params": teacher}
+    policy = registry.make_policy(cfg.policy_name, cfg.policy, obs_spec, env.action_size, **kwargs)
+    base = evaluate.policy_planner(policy, normalizers["obs"], normalizers["action"])
+    jidx = jnp.asarray(idx)
+
+    def planner(params, history, state, key):
+        return base(params, history[:, jidx], state, key)
+
+    planner.horizon, planner.n_obs_steps = base.horizon, base.n_obs_steps
+    return policy, planner, idx
+
+
+def prepare(cfg: config_lib.ExperimentConfig, run_dir: pathlib.Path, normalizers: dict | None = None) -> Prepared:
+    """Env, demonstrations, normalisers, device dataset, policy and the evaluator's planner, for training.
+
+    normalizers: the run's own (a resumed run restores them from its checkpoint); None = fit them on the
+    training split of the demonstrations.
+    """
     env = make_env(cfg)
     path = ensure_demos(cfg, env, run_dir)
-    keys = cfg.task.obs_keys or env.obs_keys
+    keys = tuple(cfg.task.obs_keys or env.obs_keys)
     store = data_lib.load_dataset(path, obs_keys=keys)
     if store.action_dim != env.action_size:
         raise ValueError(f"{path}: actions are {store.action_dim}-D but {env.name} takes {env.action_size}-D actions")
     train_store, val_store = data_lib.split_store(store)
-    obs_norm = normalizer.fit(train_store.state_obs(), "limits")
-    action_norm = normalizer.fit(train_store.actions, "limits")
-    obs_spec = {"state": (int(train_store.state_obs().shape[1]),)}
-    teacher = load_teacher(cfg, obs_spec, store.action_dim)
-    kwargs = {} if teacher is None else {"teacher_params": teacher}
-    policy = registry.make_policy(cfg.policy_name, cfg.policy, obs_spec, store.action_dim, **kwargs)
+    if normalizers is None:
+        normalizers = fit_normalizers(cfg, train_store)
+    teacher = load_teacher(cfg, {"state": (int(train_store.state_obs().shape[1]),)}, store.action_dim)
+    policy, planner, idx = _build(cfg, env, normalizers, keys, teacher)
     dataset = data_lib.to_device(train_store, horizon=policy.horizon, n_obs_steps=policy.n_obs_steps)
-    dataset = data_lib.normalize_dataset(dataset, obs_norm, action_norm)
-    idx = jnp.asarray(obs_indices(env, tuple(keys)))
-    base = evaluate.policy_planner(policy, obs_norm, action_norm)
-
-    def planner(params, history, state, key):
-        return base(params, history[:, idx], state, key)
-
-    planner.horizon, planner.n_obs_steps = base.horizon, base.n_obs_steps
+    dataset = data_lib.normalize_dataset(dataset, normalizers["obs"], normalizers["action"])
     info = {
         "demos": str(path),
         "episodes": store.num_episodes,
@@ -96,7 +155,35 @@ def prepare(cfg: config_lib.ExperimentConfig, run_dir: pathlib.Path):
         "frames": store.num_frames,
         "obs_keys": list(keys),
     }
-    return env, policy, dataset, (obs_norm, action_norm), planner, info
+    return Prepared(env, policy, planner, normalizers, keys, idx, dataset, info)
+
+
+def prepare_eval(cfg: config_lib.ExperimentConfig, normalizers: dict) -> Prepared:
+    """Env, policy and planner of a trained run, from its config and its own normalisers: no demos are
+    read (a checkpoint evaluates after its demonstrations file has moved), no teacher is loaded
+    (distilled students sample without one)."""
+    env = make_env(cfg)
+    keys = tuple(cfg.task.obs_keys or env.obs_keys)
+    policy, planner, idx = _build(cfg, env, normalizers, keys)
+    return Prepared(env, policy, planner, normalizers, keys, idx, None, {"obs_keys": list(keys)})
+
+
+def obs_names(env, keys: tuple) -> list[str]:
+    """'field[i]' names of the policy's observation dimensions, in order."""
+    return [f"{k}[{i}]" for k in keys for i in range(env.obs_slices()[k].stop - env.obs_slices()[k].start)]
+
+
+def evaluation_summary(prep: Prepared, rollout_out) -> dict[str, Any]:
+    """`evaluate.summarize` plus the closed-loop input-range report of the policy's observations."""
+    res = jax.device_get(rollout_out)
+    summary = evaluate.summarize(res)
+    if "obs_min" in res:
+        report = evaluate.obs_range_report(res["obs_min"][:, prep.obs_index], res["obs_max"][:, prep.obs_index],
+                                           prep.normalizers["obs"], obs_names(prep.env, prep.obs_keys))
+        summary["obs_range"] = {"worst": report["worst"], "worst_max_abs": report["worst_max_abs"],
+                                "episodes_outside_any": report["episodes_outside_any"],
+                                "max_abs": {k: v["max_abs"] for k, v in report["per_dim"].items()}}
+    return summary
 
 
 def load_teacher(cfg: config_lib.ExperimentConfig, obs_spec, action_dim: int):
@@ -164,11 +251,16 @@ def run(cfg: config_lib.ExperimentConfig) -> dict[str, Any]:
         if diffs:
             raise ValueError(f"cannot resume {run_dir}: the config changed in {diffs}; these settings shape the trained state")
 
-    env, policy, dataset, (obs_norm, action_norm), planner, info = prepare(cfg, run_dir)
+    restored = None if previous is None else normalizers_from_checkpoint(previous_arrays, where=str(previous))
+    prep = prepare(cfg, run_dir, normalizers=restored)
+    env, policy, planner, info = prep.env, prep.policy, prep.planner, prep.info
+    obs_norm, action_norm = prep.normalizers["obs"], prep.normalizers["action"]
+    dataset = prep.dataset
     (run_dir / "config.json").write_text(json.dumps(cfg_dict, indent=1) + "\n")
     normalizer.save(run_dir / "normalizers.json", {"obs": obs_norm, "action": action_norm})
     log(f"{policy.name}: {info['train_episodes']} train / {info['val_episodes']} val episodes, "
-        f"{info['frames']} frames; {cfg.train.seeds} seed(s), {cfg.train.steps} steps of batch {cfg.train.batch_size}")
+        f"{info['frames']} frames; {cfg.train.seeds} seed(s), {cfg.train.steps} steps of batch {cfg.train.batch_size}"
+        + ("" if restored is None else " (normalisers restored from the checkpoint)"))
 
     tcfg = cfg.train
     sampler = lambda data, key: data_lib.sample_batch(data, key, tcfg.batch_size, max_offset=tcfg.max_offset)
@@ -190,8 +282,7 @@ def run(cfg: config_lib.ExperimentConfig) -> dict[str, Any]:
     def evaluate_all(st):
         out = []
         for s in range(tcfg.seeds):
-            res = evaluate.summarize(rollout(_seed_params(st, s), eval_keys))
-            out.append(res)
+            out.append(evaluation_summary(prep, rollout(_seed_params(st, s), eval_keys)))
         return out
 
     def callback(iteration: int, st: train.TrainState, metrics: dict) -> None:
@@ -213,12 +304,18 @@ def run(cfg: config_lib.ExperimentConfig) -> dict[str, Any]:
             rates = [r["success_rate"] for r in results]
             for board, r in zip(boards, results):
                 scalars = {f"eval/{k}": v for k, v in r.items() if isinstance(v, (int, float))}
+                if "obs_range" in r:
+                    scalars["eval/obs_worst_max_abs"] = r["obs_range"]["worst_max_abs"]
+                    scalars["eval/obs_episodes_outside"] = r["obs_range"]["episodes_outside_any"]
                 scalars["eval/success_ci95_low"], scalars["eval/success_ci95_high"] = r["success_ci95"]
                 board.scalars(step, scalars)
             metrics_file.write(json.dumps({"kind": "eval", "step": step, "per_seed": results}) + "\n")
             metrics_file.flush()
+            ood = results[0].get("obs_range", {})
             log(f"step {step}: success {np.mean(rates):.3f} per seed {rates} "
-                f"(95% CI seed 0: [{results[0]['success_ci95'][0]:.2f}, {results[0]['success_ci95'][1]:.2f}])")
+                f"(95% CI seed 0: [{results[0]['success_ci95'][0]:.2f}, {results[0]['success_ci95'][1]:.2f}])"
+                + (f"; inputs: {ood['episodes_outside_any']:.0%} of episodes left the training range, furthest "
+                   f"{ood['worst']} at |{ood['worst_max_abs']:.1f}|" if ood else ""))
         if iteration % cfg.run.checkpoint_every == 0 or last:
             mean_rate = float(np.mean([h[-1]["success_rate"] for h in history])) if all(history) else -1.0
             is_best = evaluated and mean_rate > best["value"]
@@ -265,7 +362,9 @@ def media(cfg, env, planner, params, run_dir: pathlib.Path) -> dict[str, Any]:
                                episode_length=cfg.eval.episode_length, seed=cfg.eval.seed)
     rollout = evaluate.make_rollout(env, planner, vcfg, record_qpos=True)
     res = jax.device_get(rollout(params, evaluate.episode_keys(vcfg)))
-    out: dict[str, Any] = {"clock_plot": str(plot_clock(res["phi"][0], res["length"][0], cfg.eval.n_execute, run_dir / "clock.png"))}
+    out: dict[str, Any] = {}
+    if "phi" in res:  # methods with an execution clock
+        out["clock_plot"] = str(plot_clock(res["phi"][0], res["length"][0], cfg.eval.n_execute, run_dir / "clock.png"))
     m = env.mj_model
     layout = {"qpos": int(m.nq), "qvel": int(m.nv), "mocap_pos": int(3 * m.nmocap)}
     videos = []

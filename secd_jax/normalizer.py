@@ -6,6 +6,13 @@ Every mode is affine, y = x * scale + offset, so `normalize` / `unnormalize` are
 - "limits" (the paper's, DP's default): per-dimension min-max to [-1, 1]; scale = 2 / (max - min),
   offset = -1 - scale * min. A dimension with range < range_eps gets scale 1 and offset -min, so the
   constant maps to 0 instead of blowing up.
+  `min_range` (0 = DP's rule above) floors the range: a dimension whose range r is below it is mapped
+  with scale 2 / min_range about its midpoint, so it fills only [-r / min_range, r / min_range]. This is
+  what a nearly constant dimension needs: with DP's rule a range just above range_eps (a rotation
+  entry that jitters by 1e-3 under contact) gets a gain of ~2000, and a closed-loop deviation of a few
+  milliradians lands the policy's input at +-30, far outside anything it was trained on; and an action
+  dimension that never varies comes back from the network with its error multiplied by 1 instead of
+  min_range / 2 (see `fit`).
 - "gaussian": scale = 1 / std, offset = -mean / std. As in DP, a dimension with std < range_eps gets
   scale 1 and offset -mean (the std is floored by replacing it with 1, mapping the constant to 0).
 - "identity": scale 1, offset 0 (DP's treatment of RoboMimic delta actions).
@@ -55,14 +62,20 @@ def _unflatten(aux, children) -> NormParams:
 jax.tree_util.register_pytree_with_keys(NormParams, _flatten_with_keys, _unflatten)
 
 
-def fit(x: Any, mode: str = "limits", *, range_eps: float = 1e-4, dtype: Any = np.float32) -> NormParams:
+def fit(x: Any, mode: str = "limits", *, range_eps: float = 1e-4, min_range: float = 0.0,
+        dtype: Any = np.float32) -> NormParams:
     """Fit a normaliser to data x [N, D] (or [..., D]: leading dims are pooled). Runs on the host (NumPy).
 
-    Statistics are computed in float64 and stored as `dtype` arrays [D].
+    Statistics are computed in float64 and stored as `dtype` arrays [D]. min_range ("limits" only; in
+    the data's units): ranges below it are floored to it, centred on the dimension's midpoint, so no
+    dimension's gain exceeds 2 / min_range (0 = DP's behaviour).
     """
     if mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}; got {mode!r}")
     range_eps = check_float("range_eps", range_eps, low=0.0)
+    min_range = check_float("min_range", min_range, low=0.0)
+    if min_range and mode != "limits":
+        raise ValueError(f"min_range applies to mode 'limits' only; got mode {mode!r}")
     arr = np.asarray(x)
     if arr.ndim < 2:
         raise ValueError(f"x must have shape [N, D] (samples, dims); got shape {list(arr.shape)}")
@@ -77,10 +90,11 @@ def fit(x: Any, mode: str = "limits", *, range_eps: float = 1e-4, dtype: Any = n
     mean, std = arr.mean(axis=0), arr.std(axis=0)
     d = arr.shape[1]
     if mode == "limits":
-        span = hi - lo
+        span = np.maximum(hi - lo, min_range)
         const = span < range_eps
         scale = np.where(const, 1.0, 2.0 / np.where(const, 1.0, span))
-        offset = np.where(const, -lo, -1.0 - scale * lo)
+        # -scale * midpoint (= -1 - scale * lo when the range is not floored)
+        offset = np.where(const, -lo, -scale * 0.5 * (lo + hi))
     elif mode == "gaussian":
         const = std < range_eps
         scale = np.where(const, 1.0, 1.0 / np.where(const, 1.0, std))

@@ -169,6 +169,9 @@ class Policy:
     sample_fn: Callable[..., Any]
     encoder_cfg: encoders.EncoderConfig
     extras: Mapping[str, Callable] = dataclasses.field(default_factory=dict)
+    # True when sample_fn accepts return_clock=True and returns (actions, phi [B, H]): SECD with a
+    # learned clock. The evaluator and the deployment controller ask for a clock only then.
+    has_clock: bool = False
 
     def init(self, key: jax.Array):
         return self.init_fn(key)

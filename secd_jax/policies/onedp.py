@@ -16,7 +16,7 @@ The paper alternates a psi update (Adam lr 2e-5, b1 0) and a generator update (l
 loss gives both: psi's loss depends on psi only (A_k is stopped), the surrogate on theta only (phi and
 psi outputs are stopped), so one gradient of their sum is exactly (grad_psi L_psi, grad_theta L_G), and
 Adam is elementwise, so per-subtree learning rates (`TrainConfig(lr=2e-5, lr_groups={'generator': 1e-6},
-betas=(0.0, 0.999), weight_decay=0.0)`, see `train_config`) reproduce the two optimisers. The one
+betas=(0.0, 0.999), weight_decay=0.0)`, see `TRAIN_DEFAULTS`) reproduce the two optimisers. The one
 difference to strict alternation: the generator's step uses psi from BEFORE psi's step on the same batch
 (simultaneous rather than sequential updates, a lag of one psi step at lr 2e-5).
 
@@ -36,7 +36,6 @@ import jax
 import jax.numpy as jnp
 
 from secd_jax import _validate as V
-from secd_jax import train as train_lib
 from secd_jax.policies.base import Policy, normalize_obs_spec
 from secd_jax.policies.diffusion import DiffusionConfig, batch_size, make_backbone, make_schedule, q_sample
 
@@ -79,11 +78,9 @@ class OneDPConfig:
         return self.teacher.network
 
 
-def train_config(**overrides) -> train_lib.TrainConfig:
-    """The paper's optimiser for OneDP: Adam (b1 0, b2 0.999, no decay), psi lr 2e-5, generator lr 1e-6."""
-    kw = dict(lr=2e-5, lr_groups={"generator": 1e-6}, betas=(0.0, 0.999), weight_decay=0.0)
-    kw.update(overrides)
-    return train_lib.TrainConfig(**kw)
+# The paper's optimiser for OneDP: Adam (b1 0, b2 0.999, no decay), psi lr 2e-5, generator lr 1e-6.
+# The registry applies these TrainConfig fields whenever 'onedp' is selected (user overrides win).
+TRAIN_DEFAULTS = {"lr": 2e-5, "lr_groups": (("generator", 1e-6),), "betas": (0.0, 0.999), "weight_decay": 0.0}
 
 
 def make(cfg: OneDPConfig, obs_spec: Any, action_dim: int, *, teacher_params: Any = None) -> Policy:

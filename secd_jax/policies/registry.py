@@ -16,20 +16,32 @@ from typing import Any, Callable, Mapping
 from secd_jax.policies import consistency, diffusion, flow, meanflow, onedp, secd
 from secd_jax.policies.base import NetworkConfig, Policy
 
-_FAMILIES: dict[str, tuple[type, Callable[..., Policy]]] = {
-    "secd": (secd.SECDConfig, secd.make),
-    "dp": (diffusion.DiffusionConfig, diffusion.make),
-    "flow": (flow.FlowConfig, flow.make),
-    "mp1": (meanflow.MeanFlowConfig, meanflow.make),
-    "edm": (consistency.EDMConfig, consistency.make_teacher),
-    "cp": (consistency.ConsistencyConfig, consistency.make),
-    "onedp": (onedp.OneDPConfig, onedp.make),
-}
-_TEACHERS = {"cp": "edm", "onedp": "dp"}
+@dataclasses.dataclass(frozen=True)
+class Family:
+    """One method family: its config class, its constructor, the family its teacher comes from
+    (distillation methods only) and the method's own training defaults (TrainConfig fields applied when
+    the family is selected, before the user's `train.*` overrides)."""
+
+    name: str
+    config_cls: type
+    make: Callable[..., Policy]
+    teacher: str | None = None
+    train_defaults: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+
+
+_FAMILIES: dict[str, Family] = {f.name: f for f in (
+    Family("secd", secd.SECDConfig, secd.make),
+    Family("dp", diffusion.DiffusionConfig, diffusion.make),
+    Family("flow", flow.FlowConfig, flow.make),
+    Family("mp1", meanflow.MeanFlowConfig, meanflow.make),
+    Family("edm", consistency.EDMConfig, consistency.make_teacher),
+    Family("cp", consistency.ConsistencyConfig, consistency.make, teacher="edm"),
+    Family("onedp", onedp.OneDPConfig, onedp.make, teacher="dp", train_defaults=onedp.TRAIN_DEFAULTS),
+)}
 POLICY_NAMES = tuple(_FAMILIES)
 
 
-def _family(name: str):
+def family(name: str) -> Family:
     if name not in _FAMILIES:
         raise ValueError(f"unknown policy {name!r}; policies: {', '.join(POLICY_NAMES)}")
     return _FAMILIES[name]
@@ -37,13 +49,17 @@ def _family(name: str):
 
 def config_classes() -> tuple[type, ...]:
     """Every config dataclass a saved experiment config may name."""
-    return tuple(c for c, _ in _FAMILIES.values()) + (NetworkConfig,)
+    return tuple(f.config_cls for f in _FAMILIES.values()) + (NetworkConfig,)
 
 
 def teacher_name(name: str) -> str | None:
     """The family whose trained params a distillation method needs ('cp' -> 'edm', 'onedp' -> 'dp')."""
-    _family(name)
-    return _TEACHERS.get(name)
+    return family(name).teacher
+
+
+def train_defaults(name: str) -> dict[str, Any]:
+    """The TrainConfig fields method `name` trains with unless the user overrides them."""
+    return dict(family(name).train_defaults)
 
 
 def _shared_fields(cfg: Any) -> dict:
@@ -54,8 +70,7 @@ def _shared_fields(cfg: Any) -> dict:
 def default_config(name: str, like: Any = None) -> Any:
     """`name`'s default config; with `like` (another family's config) its horizon, history and network
     are carried over (into the teacher's config for 'cp' / 'onedp'), so switching methods keeps the backbone."""
-    cls, _ = _family(name)
-    cfg = cls()
+    cfg = family(name).config_cls()
     if like is None:
         return cfg
     shared = _shared_fields(like)
@@ -88,15 +103,17 @@ def make_policy(name: str, cfg: Any = None, obs_spec: Any = None, action_dim: in
     teacher_params: the frozen teacher for 'cp' ('edm' params) and 'onedp' ('dp' params); ignored
     elsewhere is an error (a teacher given to a non-distillation method is almost surely a mistake).
     """
-    cls, make = _family(name)
+    fam = family(name)
+    cls = fam.config_cls
     cfg = cls() if cfg is None else cfg
     if not isinstance(cfg, cls):
         raise ValueError(f"policy {name!r} needs a {cls.__name__}; got {type(cfg).__name__}")
     if obs_spec is None or action_dim is None:
         raise ValueError("make_policy needs obs_spec and action_dim")
     cfg = apply_overrides(cfg, overrides)
-    if name in _TEACHERS:
-        return make(cfg, obs_spec, action_dim, teacher_params=teacher_params)
+    if fam.teacher is not None:
+        return fam.make(cfg, obs_spec, action_dim, teacher_params=teacher_params)
     if teacher_params is not None:
-        raise ValueError(f"policy {name!r} is not distilled; teacher_params is only for {sorted(_TEACHERS)}")
-    return make(cfg, obs_spec, action_dim)
+        distilled = sorted(f.name for f in _FAMILIES.values() if f.teacher)
+        raise ValueError(f"policy {name!r} is not distilled; teacher_params is only for {distilled}")
+    return fam.make(cfg, obs_spec, action_dim)

@@ -220,4 +220,5 @@ def make(cfg: SECDConfig, obs_spec: Any, action_dim: int) -> Policy:
         sample_fn=sample_fn,
         encoder_cfg=enc_cfg,
         extras={"generate": generate},
+        has_clock=cfg.learned_clock,
     )
