@@ -25,7 +25,10 @@ Observation (flat float32, world frame), in this order:
   cup_pos    [3 * N]   cup centres (m), slot order; inactive cups sit at their parking spots
   cup_vel    [3 * N]   cup linear velocities (m/s)
   goal_pos   [2]       basket centre xy (m)
-D = 13 + 6 N (25 for the default N = 2).
+  tcp_setpoint [3]     the position controller's stored TCP set-point (m), which the action's position
+                       delta is added to (see envs/cup_place.py: without it the action is not a
+                       function of the observation)
+D = 16 + 6 N (28 for the default N = 2).
 
 Delivery (latched per cup in info["delivered"]): an active cup inside the basket footprint
 (|dx|, |dy| < 0.09 - r), resting below the rim (centre z < half-height + 1.5 cm) and released (fingers
@@ -109,7 +112,8 @@ class ConveyorCup(Env):
         self.mjx_model = mjx.put_model(self.mj_model, impl="jax")
         n = cfg.n_cups
         self.cup_body = np.array([mujoco.mj_name2id(self.mj_model, mujoco.mjtObj.mjOBJ_BODY, f"cup{i}") for i in range(n)])
-        self.obs_sizes = {"tcp_pos": 3, "tcp_rot6d": 6, "fingers": 2, "cup_pos": 3 * n, "cup_vel": 3 * n, "goal_pos": 2}
+        self.obs_sizes = {"tcp_pos": 3, "tcp_rot6d": 6, "fingers": 2, "cup_pos": 3 * n, "cup_vel": 3 * n, "goal_pos": 2,
+                          "tcp_setpoint": 3}
         self.goal = jnp.array(assets.BASKET_CENTER, jnp.float32)
 
     # ---------------------------------------------------------------- reset
@@ -149,7 +153,7 @@ class ConveyorCup(Env):
             "goal": self.goal,
             "rng": k_ep,
         }
-        obs = self._obs(qpos, qvel)
+        obs = self._obs(qpos, qvel, home)
         metrics = self._metrics(info)
         return State(data=data, obs=obs, reward=jnp.zeros(()), done=jnp.array(False), metrics=metrics, info=info)
 
@@ -176,7 +180,7 @@ class ConveyorCup(Env):
                     delivered=delivered, failed=failed, success=success, truncated=truncated)
         return State(
             data=data,
-            obs=self._obs(qpos, qvel),
+            obs=self._obs(qpos, qvel, sp),
             reward=success.astype(jnp.float32),
             done=success | truncated | blown,
             metrics=self._metrics(info),
@@ -184,10 +188,10 @@ class ConveyorCup(Env):
         )
 
     # ---------------------------------------------------------------- pieces
-    def _obs(self, qpos, qvel) -> jax.Array:
-        return jnp.concatenate(list(self.obs_dict(qpos, qvel).values())).astype(jnp.float32)
+    def _obs(self, qpos, qvel, setpoint) -> jax.Array:
+        return jnp.concatenate(list(self.obs_dict(qpos, qvel, setpoint).values())).astype(jnp.float32)
 
-    def obs_dict(self, qpos, qvel) -> dict[str, jax.Array]:
+    def obs_dict(self, qpos, qvel, setpoint) -> dict[str, jax.Array]:
         n = self.config.n_cups
         cups = [gripper.cup_state(qpos, qvel, i) for i in range(n)]
         return dict(
@@ -195,6 +199,7 @@ class ConveyorCup(Env):
             cup_pos=jnp.concatenate([c[0] for c in cups]),
             cup_vel=jnp.concatenate([c[2] for c in cups]),
             goal_pos=self.goal,
+            tcp_setpoint=setpoint,
         )
 
     def in_basket(self, cup_pos: jax.Array) -> jax.Array:

@@ -12,7 +12,11 @@ Observation (flat float32, world frame), in this order:
   cup_pos    [3]  cup centre (m)
   cup_vel    [3]  cup linear velocity (m/s)
   goal_pos   [2]  coaster centre xy (m)
-D = 19.
+  tcp_setpoint [3] the position controller's stored TCP set-point (m), which the action's position
+                  delta is added to (a robot's commanded pose). The set-point leads the TCP by the
+                  servo lag (~1-2 cm in motion), so without it the action is not a function of the
+                  observation: a policy would have to guess where its deltas start from.
+D = 22.
 
 Success (checked every step, latched in info["success"]): cup centre within `success_radius` (2 cm)
 of the coaster centre in xy, upright (R_zz > 0.95), resting (speed < 5 cm/s, standing on the table)
@@ -75,7 +79,8 @@ class CupPlace(Env):
         self.mj_model = mujoco.MjModel.from_xml_string(assets.cup_place_xml())
         self.mj_model.opt.timestep = cfg.sim_dt
         self.mjx_model = mjx.put_model(self.mj_model, impl="jax")
-        self.obs_sizes = {"tcp_pos": 3, "tcp_rot6d": 6, "fingers": 2, "cup_pos": 3, "cup_vel": 3, "goal_pos": 2}
+        self.obs_sizes = {"tcp_pos": 3, "tcp_rot6d": 6, "fingers": 2, "cup_pos": 3, "cup_vel": 3, "goal_pos": 2,
+                          "tcp_setpoint": 3}
 
     def reset(self, key: jax.Array) -> State:
         cfg = self.config
@@ -101,7 +106,7 @@ class CupPlace(Env):
             "goal": goal,
             "rng": k_ep,
         }
-        return State(data=data, obs=self._obs(qpos, qvel, goal), reward=jnp.zeros(()), done=jnp.array(False),
+        return State(data=data, obs=self._obs(qpos, qvel, goal, home), reward=jnp.zeros(()), done=jnp.array(False),
                      metrics=self._metrics(info, qpos, goal), info=info)
 
     def step(self, state: State, action: jax.Array) -> State:
@@ -121,7 +126,7 @@ class CupPlace(Env):
         truncated = step >= cfg.episode_length
         info = dict(info, step=step, ctrl=target, setpoint=sp, grip=gripper.sanitize_action(action)[9],
                     success=success, truncated=truncated)
-        return State(data=data, obs=self._obs(qpos, qvel, goal), reward=success.astype(jnp.float32),
+        return State(data=data, obs=self._obs(qpos, qvel, goal, sp), reward=success.astype(jnp.float32),
                      done=success | truncated | nan_guard(qpos, qvel), metrics=self._metrics(info, qpos, goal),
                      info=info)
 
@@ -132,12 +137,12 @@ class CupPlace(Env):
         resting = (jnp.linalg.norm(vel) < 0.05) & (pos[2] < assets.CUP_HALF_HEIGHT + 0.01)
         return centred & (rzz > 0.95) & resting & gripper.cup_released(qpos, pos)
 
-    def obs_dict(self, qpos, qvel, goal) -> dict[str, jax.Array]:
+    def obs_dict(self, qpos, qvel, goal, setpoint) -> dict[str, jax.Array]:
         pos, _, vel, _ = gripper.cup_state(qpos, qvel, 0)
-        return dict(gripper.robot_obs(qpos), cup_pos=pos, cup_vel=vel, goal_pos=goal)
+        return dict(gripper.robot_obs(qpos), cup_pos=pos, cup_vel=vel, goal_pos=goal, tcp_setpoint=setpoint)
 
-    def _obs(self, qpos, qvel, goal) -> jax.Array:
-        return jnp.concatenate(list(self.obs_dict(qpos, qvel, goal).values())).astype(jnp.float32)
+    def _obs(self, qpos, qvel, goal, setpoint) -> jax.Array:
+        return jnp.concatenate(list(self.obs_dict(qpos, qvel, goal, setpoint).values())).astype(jnp.float32)
 
     def _metrics(self, info, qpos, goal) -> dict:
         pos = qpos[gripper.N_ROBOT_Q:gripper.N_ROBOT_Q + 3]

@@ -32,3 +32,35 @@ def shared_dir() -> pathlib.Path:
     if not SHARED.exists():
         pytest.fail(f"the shared specifications folder is missing: {SHARED}")
     return SHARED
+
+
+# Tiny settings for end-to-end CLI runs of every method (plumbing, not learning): a 2-level U-Net of
+# widths 8/16, 2 optimiser steps, 2 evaluation episodes of 16 control steps.
+TINY_RUN = [
+    "--policy.network.down_dims=[8,16]",
+    "--policy.network.embed_dim=8",
+    "--policy.network.n_groups=4",
+    "--task.env.episode_length=16",
+    "--train.steps=2",
+    "--train.steps_per_iter=2",
+    "--train.batch_size=4",
+    "--eval.num_episodes=2",
+    "--run.eval_every=1",
+    "--run.checkpoint_every=1",
+    "--run.videos=0",
+    "--run.progress=false",
+    "--run.tensorboard=false",
+]
+
+
+@pytest.fixture(scope="session")
+def tiny_cup_place_demos(tmp_path_factory) -> pathlib.Path:
+    """Four expert demonstrations of Cup Place in a RoboMimic-layout file (generated once per worker)."""
+    import envs
+    from envs import demos
+
+    env = envs.make("cup_place")
+    episodes, _ = demos.generate(env, 4, batch=4, seed=0, progress=False)
+    path = tmp_path_factory.mktemp("demos") / "cup_place_4.hdf5"
+    demos.write_demos(str(path), episodes, demos.env_args(env))
+    return path

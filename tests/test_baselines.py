@@ -258,3 +258,42 @@ def test_registry_names_and_defaults():
 def test_bad_configs(make, match):
     with pytest.raises(ValueError, match=match):
         make()
+
+
+def _with_secd():
+    from secd_jax.policies import secd
+
+    return dict(POLICIES, **{f"secd-{v}": (secd.make(secd.SECDConfig(variant=v, network=TINY), OBS, DA), 1) for v in "AD"})
+
+
+@pytest.mark.parametrize("name", list(_with_secd()))
+def test_every_family_plans_through_the_evaluator(name):
+    """evaluate.policy_planner used to pass return_clock=True to every family: dp, flow, mp1, edm, cp and
+    onedp raised TypeError when traced. Only methods with a clock return one."""
+    from secd_jax import evaluate, normalizer
+
+    pol, _ = _with_secd()[name]
+    assert pol.has_clock == (name == "secd-D")
+    params = jax.eval_shape(pol.init, jax.random.PRNGKey(0))
+    ident = lambda d: normalizer.fit(np.stack([-np.ones(d), np.ones(d)]))
+    plan = evaluate.policy_planner(pol, ident(3), ident(DA))
+    chunk, phi = jax.eval_shape(plan, params, jax.ShapeDtypeStruct((2, 3), jnp.float32), None, jax.random.PRNGKey(1))
+    assert chunk.shape == (16, DA)
+    assert (phi is not None) == pol.has_clock
+    if pol.has_clock:
+        assert phi.shape == (16,)
+
+
+def test_selecting_a_method_applies_its_own_training_defaults():
+    """OneDP trains with the paper's optimiser (Adam b1 0, lr 2e-5, generator 1e-6, no decay) unless the
+    user overrides it; `onedp.train_config` used to exist and was never used by the CLI."""
+    from secd_jax import config as config_lib
+    from secd_jax.policies import onedp
+
+    cfg = config_lib.apply_overrides(config_lib.preset("cup_place"), ["policy_name=onedp"])
+    assert cfg.train.lr == 2e-5 and cfg.train.betas == (0.0, 0.999) and cfg.train.weight_decay == 0.0
+    assert dict(cfg.train.lr_groups) == {"generator": 1e-6} and registry.train_defaults("onedp") == onedp.TRAIN_DEFAULTS
+    assert cfg.train.steps == 100_000  # the preset's fields the method does not set stay
+    cfg = config_lib.apply_overrides(config_lib.preset("cup_place"), ["train.lr=3e-5", "policy_name=onedp"])
+    assert cfg.train.lr == 3e-5  # the user's value wins, wherever it stands
+    assert config_lib.apply_overrides(config_lib.preset("cup_place"), ["policy_name=dp"]).train == config_lib.preset("cup_place").train

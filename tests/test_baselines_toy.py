@@ -24,6 +24,8 @@ from secd_jax import toy, train
 from secd_jax.policies import consistency, diffusion, flow, meanflow, onedp
 from secd_jax.policies.base import NetworkConfig
 
+pytestmark = [pytest.mark.slow, pytest.mark.learning]
+
 NET = NetworkConfig(down_dims=(32,), embed_dim=16, n_groups=8)
 OBS = {"state": (2,)}
 BATCH = 64

@@ -12,9 +12,11 @@ import pytest
 import envs
 from envs.experts import make_expert
 
+pytestmark = [pytest.mark.mjx, pytest.mark.slow]
+
 BATCH = 32  # one batch size for every batched rollout in the suite (one compiled program per env)
 CHUNK = 40  # control steps per compiled rollout call
-DOCUMENTED_OBS = {"conveyor_cup": 25, "cup_place": 19}
+DOCUMENTED_OBS = {"conveyor_cup": 28, "cup_place": 22}
 
 
 def rollout(env, keys_seed: int, n_steps: int, random_prob: float, noise: float = 1.0):
@@ -55,6 +57,12 @@ def test_api_jit_reset_step_obs_and_determinism(name):
     assert s1.obs.shape == s0.obs.shape and bool(jnp.all(jnp.isfinite(s1.obs)))
     assert int(s1.info["step"]) == 1 and not bool(s1.done)
     assert not bool(s1.info["success"]) and float(s1.reward) == 0.0
+    # the action's position delta is added to the controller's set-point, which the policy observes:
+    # the observed set-point moves by exactly action_scale * dpos (it used to be hidden state)
+    sp0, sp1 = env.split_obs(s0.obs)["tcp_setpoint"], env.split_obs(s1.obs)["tcp_setpoint"]
+    np.testing.assert_allclose(sp0, s0.info["setpoint"])
+    np.testing.assert_allclose(sp1, s1.info["setpoint"])
+    np.testing.assert_allclose(sp1 - sp0, env.config.action_scale * a[:3], atol=1e-6)
     # a different key gives a different episode
     assert not np.array_equal(np.asarray(reset(jax.random.PRNGKey(4)).obs), np.asarray(s0.obs))
     # NaN actions are sanitised to "hold" instead of poisoning the physics

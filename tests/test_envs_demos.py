@@ -13,6 +13,8 @@ import pytest
 import envs
 from envs import demos
 
+pytestmark = [pytest.mark.mjx, pytest.mark.slow]
+
 
 @pytest.fixture(scope="module")
 def cup_place_demos(tmp_path_factory):

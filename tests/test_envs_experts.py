@@ -9,6 +9,8 @@ import pytest
 import envs
 from test_envs import rollout
 
+pytestmark = [pytest.mark.mjx, pytest.mark.slow]
+
 
 @pytest.mark.parametrize("name", envs.registered())
 def test_expert_success_rate(name):

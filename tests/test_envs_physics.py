@@ -13,6 +13,8 @@ import envs
 from envs import assets, gripper
 from envs.experts import make_expert
 
+pytestmark = [pytest.mark.mjx, pytest.mark.slow]
+
 DOWN = np.asarray(gripper.down_rot6d())
 
 

@@ -12,6 +12,8 @@ import pytest
 
 from test_envs_demos import cup_place_demos  # noqa: F401  (shared module fixture: one generated file)
 
+pytestmark = [pytest.mark.mjx, pytest.mark.slow]
+
 _PROBE = (
     "import mujoco; m = mujoco.MjModel.from_xml_string('<mujoco><worldbody><geom size=\"1\"/></worldbody></mujoco>');"
     "r = mujoco.Renderer(m, 16, 16); r.update_scene(mujoco.MjData(m)); r.render(); r.close()"

@@ -154,3 +154,51 @@ def test_summaries_and_reports():
     assert rep["best"] == 0.7 and math.isclose(rep["final5_mean"], (0.4 + 0.6 + 0.7 + 0.2 + 0.3) / 5)
     across = evaluate.seeds_report([{"best": 0.5, "final5_mean": 0.4}, {"best": 0.7, "final5_mean": 0.6}])
     assert math.isclose(across["best"]["mean"], 0.6) and across["best"]["std"] > 0
+
+
+def test_planner_without_a_clock_runs_and_returns_no_phi():
+    """Families without an execution clock (DP, flow, ...) plan (chunk, None): no phi in the results."""
+    env = CounterEnv(goal=1e9)
+    base = _chunk_planner(0.5)
+
+    def plan(params, history, state, key):
+        return base(params, history, state, key)[0], None
+
+    plan.horizon, plan.n_obs_steps = 16, 2
+    res = evaluate.make_rollout(env, plan, evaluate.EvalConfig(num_episodes=3))(None, evaluate.episode_keys(evaluate.EvalConfig(num_episodes=3)))
+    assert "phi" not in res and res["length"].tolist() == [40, 40, 40]
+
+
+@pytest.mark.parametrize("n_execute", [1, 8])
+def test_expert_planner_is_stepped_every_control_step_for_any_n_execute(n_execute):
+    """The closed-loop expert sees the state at every step: it stops exactly at the goal it aims for,
+    whatever n_execute (a chunked expert would overshoot by up to n_execute - 1 steps)."""
+    env = CounterEnv(goal=1e9)
+    calls = []
+
+    def expert(state, key):
+        calls.append(1)
+        return jnp.where(state.obs[0] < 3.0, 1.0, 0.0)[None]  # walk to x = 3, then hold
+
+    cfg = evaluate.EvalConfig(num_episodes=4, n_execute=n_execute)
+    res = jax.device_get(evaluate.make_rollout(env, evaluate.expert_planner(expert), cfg)(None, evaluate.episode_keys(cfg)))
+    assert np.all(res["obs_max"][:, 0] < 4.0), res["obs_max"]  # never more than one step past 3
+    assert np.all(res["obs_max"][:, 0] >= 3.0)
+    assert res["length"].tolist() == [40] * 4
+
+
+def test_rollout_records_the_range_of_observations_and_the_report_flags_excursions():
+    env = CounterEnv(goal=1e9)
+    cfg = evaluate.EvalConfig(num_episodes=2)
+    res = jax.device_get(evaluate.make_rollout(env, _chunk_planner(0.25), cfg)(None, evaluate.episode_keys(cfg)))
+    # position x0 + 0.25 t over 40 steps; step counter 0..40
+    np.testing.assert_allclose(res["obs_max"][:, 0] - res["obs_min"][:, 0], 10.0, atol=1e-5)
+    np.testing.assert_allclose(res["obs_max"][:, 1], 40.0)
+    from secd_jax import normalizer
+
+    norm = normalizer.fit(np.array([[0.0, 0.0], [20.0, 40.0]]))  # trained on x in [0, 20], steps [0, 40]
+    rep = evaluate.obs_range_report(res["obs_min"], res["obs_max"], norm, ["x", "step"])
+    assert rep["episodes_outside_any"] == 0.0 and rep["per_dim"]["step"]["max_abs"] == pytest.approx(1.0)
+    narrow = normalizer.fit(np.array([[0.0, 0.0], [5.0, 40.0]]))  # x beyond 5 was never seen
+    rep = evaluate.obs_range_report(res["obs_min"], res["obs_max"], narrow, ["x", "step"])
+    assert rep["worst"] == "x" and rep["episodes_outside_any"] == 1.0 and rep["worst_max_abs"] > 2.9

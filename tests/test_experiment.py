@@ -22,6 +22,8 @@ import pytest
 
 from secd_jax import checkpoint, cli, tensorboard
 
+pytestmark = [pytest.mark.mjx, pytest.mark.slow, pytest.mark.learning]
+
 SHRUNK = [
     "--task.num_demos=32",
     "--task.env.cup_region=(-0.09,-0.07,-0.01,0.01)",

@@ -132,3 +132,32 @@ def test_validation_names_the_argument():
         nz.unnormalize(p, np.zeros((3, 6)))
     with pytest.raises(ValueError, match="params must be a normaliser"):
         nz.normalize({"mean": 0}, x)
+
+
+def test_min_range_floors_the_gain_of_nearly_constant_dims():
+    """A rotation entry that jitters by 1e-3 (range just above range_eps) got a gain of ~2000 under DP's
+    rule, so a 5 mrad closed-loop deviation read as -10; with min_range 0.05 the gain is 40."""
+    rng = np.random.default_rng(0)
+    x = np.stack([rng.uniform(-0.2, 0.2, 500), 1.0 + 1e-3 * rng.uniform(-0.5, 0.5, 500), np.full(500, -1.0)], -1)
+    dp = nz.fit(x)
+    assert dp["scale"][1] > 1500  # the amplification
+    assert float(nz.normalize(dp, np.array([0.0, 1.005, -1.0]))[1]) > 9
+    p = nz.fit(x, min_range=0.05)
+    np.testing.assert_allclose(p["scale"], [2 / (x[:, 0].max() - x[:, 0].min()), 40.0, 40.0], rtol=1e-5)
+    y = np.asarray(nz.normalize(p, x))
+    assert np.abs(y[:, 1]).max() <= 1e-3 / 0.05 + 1e-4  # the jitter fills +-0.02, centred on its midpoint
+    np.testing.assert_allclose(y[:, 2], 0.0, atol=1e-6)
+    assert float(nz.normalize(p, np.array([0.0, 1.005, -1.0]))[1]) == pytest.approx(0.2, abs=0.03)
+    # dims with a range above the floor keep DP's exact [-1, 1] map
+    assert y[:, 0].min() == pytest.approx(-1.0, abs=1e-5) and y[:, 0].max() == pytest.approx(1.0, abs=1e-5)
+    # a network error of 0.1 on the constant action dim comes back as 0.1 * 0.05 / 2 instead of 0.1
+    back = np.asarray(nz.unnormalize(p, np.array([0.0, 0.0, 0.1])))
+    assert back[2] == pytest.approx(-1.0 + 0.0025, abs=1e-6)
+    np.testing.assert_allclose(np.asarray(nz.unnormalize(p, y)), x, atol=1e-5)
+
+
+def test_min_range_is_validated():
+    with pytest.raises(ValueError, match="min_range"):
+        nz.fit(_data(), min_range=-1.0)
+    with pytest.raises(ValueError, match="limits"):
+        nz.fit(_data(), "gaussian", min_range=0.1)

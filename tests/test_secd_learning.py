@@ -14,9 +14,12 @@ OneDP-S cover both modes on the same task (tests/test_baselines_toy.py). See the
 
 import jax
 import numpy as np
+import pytest
 
 from secd_jax import toy, train
 from secd_jax.policies import NetworkConfig, SECDConfig, secd
+
+pytestmark = [pytest.mark.slow, pytest.mark.learning]
 
 
 def test_variant_d_clock_tracks_the_speed_profile():

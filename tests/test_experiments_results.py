@@ -1,0 +1,61 @@
+"""experiments.results: cells read from run directories, the results schema, the README table."""
+
+import json
+
+import pytest
+
+from experiments import results
+
+
+def _fake_run(tmp_path, curves, episodes=100):
+    run = tmp_path / "run"
+    run.mkdir()
+    cfg = {"task": {"name": "cup_place", "num_demos": 200, "env": [], "obs_keys": None, "obs_min_range": 0.05,
+                    "action_min_range": 0.05},
+           "policy_name": "secd", "policy": {"network": {"down_dims": [256, 512, 1024]}},
+           "train": {"steps": 300, "batch_size": 100, "lr": 1e-4, "warmup": 500, "schedule": "cosine"},
+           "eval": {"n_execute": 8, "inference_delay": 0, "episode_length": None, "seed": 100000}}
+    (run / "config.json").write_text(json.dumps(cfg))
+    rows = [{"kind": "train", "step": 100, "loss": [0.1] * len(curves)}]
+    for i, step in enumerate((100, 200, 300)):
+        per_seed = [{"episodes": episodes, "success_rate": c[i], "success_ci95": [c[i] - 0.05, c[i] + 0.05]} for c in curves]
+        rows.append({"kind": "eval", "step": step, "per_seed": per_seed})
+    rows.append(rows[-1])  # a resumed run writes its last evaluation again: counted once
+    (run / "metrics.jsonl").write_text("\n".join(json.dumps(r) for r in rows) + "\n")
+    return run
+
+
+def test_cell_reads_best_final_and_curve_per_seed(tmp_path):
+    run = _fake_run(tmp_path, [[0.2, 0.9, 0.7], [0.5, 0.6, 0.8]])
+    cell = results.cell_from_run(run, method="secd-D")
+    assert cell["method"] == "secd-D" and cell["task"] == "cup_place" and cell["seeds"] == 2
+    assert cell["episodes"] == 100 and cell["steps"] == 300
+    assert [p["best"] for p in cell["per_seed"]] == [0.9, 0.8]
+    assert cell["per_seed"][0]["best_step"] == 200 and cell["per_seed"][0]["curve"] == [[100, 0.2], [200, 0.9], [300, 0.7]]
+    assert cell["per_seed"][1]["final_five_mean"] == pytest.approx((0.5 + 0.6 + 0.8) / 3)
+    assert cell["best_mean"] == pytest.approx(0.85)
+
+
+def test_results_file_round_trip_and_readme_block(tmp_path):
+    run = _fake_run(tmp_path, [[0.2, 0.9, 0.7]])
+    out = tmp_path / "res" / "x.json"
+    assert results.main(["collect", "--name", "x", "--device", "test-device", "--commit", "abc",
+                         "--cell", f"cup_place:dp-ddim16:{run}", "--out", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    assert {"name", "device", "commit", "cells"} <= set(doc) and doc["cells"][0]["method"] == "dp-ddim16"
+    readme = tmp_path / "README.md"
+    readme.write_text(f"intro\n{results.README_BEGIN}\nold\n{results.README_END}\noutro\n")
+    results.rewrite_readme(readme, results.load([out]))
+    text = readme.read_text()
+    assert "old" not in text and "| cup_place | dp-ddim16 | 0.900 [0.850, 0.950] |" in text
+    assert text.startswith("intro\n") and text.endswith("outro\n") and "test-device" in text
+
+
+def test_bad_inputs_are_named(tmp_path, capsys):
+    assert results.main(["collect", "--name", "x", "--device", "d", "--cell", "nonsense", "--out", str(tmp_path / "o.json")]) == 2
+    assert "TASK:METHOD:RUN_DIR" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="no metrics.jsonl"):
+        results.cell_from_run(tmp_path)
+    (tmp_path / "bad.json").write_text("{}")
+    with pytest.raises(ValueError, match="not a results file"):
+        results.load([tmp_path / "bad.json"])
