@@ -23,6 +23,9 @@ def gl_backend() -> str:
     return os.environ.get("MUJOCO_GL", "")
 
 
+_GL_FAILURE: list[str] = []  # MuJoCo aborts the whole process on a render context created after a failed one
+
+
 def render_states(mj_model, states: np.ndarray, layout: dict, *, width: int = 320, height: int = 240,
                   camera: str = "overview", stride: int = 1) -> np.ndarray:
     """states [T, S] = concat(qpos, qvel, mocap_pos) -> frames [T', H, W, 3] uint8 (every `stride`-th)."""
@@ -34,7 +37,13 @@ def render_states(mj_model, states: np.ndarray, layout: dict, *, width: int = 32
         raise ValueError(f"states must have shape [T, {nq + nv + nm}] (qpos, qvel, mocap_pos); got {list(states.shape)}")
     data = mujoco.MjData(mj_model)
     frames = []
-    renderer = mujoco.Renderer(mj_model, height, width)
+    if _GL_FAILURE:
+        raise RuntimeError(f"rendering failed earlier in this process ({_GL_FAILURE[0]}); not retried")
+    try:
+        renderer = mujoco.Renderer(mj_model, height, width)
+    except Exception as exc:
+        _GL_FAILURE.append(f"{type(exc).__name__}: {exc}".splitlines()[0])
+        raise
     try:
         for s in states[::stride]:
             data.qpos[:] = s[:nq]

@@ -86,6 +86,25 @@ def cell_from_run(run_dir: str | pathlib.Path, *, task: str | None = None, metho
     }
 
 
+def unpack_log(log: str | pathlib.Path, out_dir: str | pathlib.Path) -> pathlib.Path:
+    """A run log that carries the run's evaluation rows (metrics.jsonl lines) and a `CONFIG {json}` line
+    (what a remote job sends back instead of the whole run directory) -> a run directory holding
+    config.json and metrics.jsonl, readable by `cell_from_run`."""
+    rows, cfg = [], None
+    for line in pathlib.Path(log).read_text().splitlines():
+        if line.startswith('{"kind": "eval"'):
+            rows.append(line)
+        elif line.startswith("CONFIG {"):
+            cfg = line[len("CONFIG "):]
+    if cfg is None or not rows:
+        raise ValueError(f"{log} carries no CONFIG line or no evaluation rows")
+    out = pathlib.Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.json").write_text(json.dumps(json.loads(cfg), indent=1) + "\n")
+    (out / "metrics.jsonl").write_text("\n".join(rows) + "\n")
+    return out
+
+
 def git_commit(root: str | pathlib.Path = ".") -> str:
     try:
         return subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, check=True).stdout.strip()
@@ -157,6 +176,9 @@ def main(argv: list[str] | None = None) -> int:
     c.add_argument("--out", required=True)
     t = sub.add_parser("table", help="Markdown table of results files")
     t.add_argument("files", nargs="+")
+    u = sub.add_parser("unpack", help="a remote run's log (eval rows + CONFIG line) -> a run directory")
+    u.add_argument("log")
+    u.add_argument("out_dir")
     r = sub.add_parser("readme", help="rewrite the README's results block")
     r.add_argument("readme")
     r.add_argument("files", nargs="+")
@@ -171,6 +193,8 @@ def main(argv: list[str] | None = None) -> int:
                 cells.append(cell_from_run(parts[2], task=parts[0], method=parts[1]))
             write(a.out, a.name, a.device, a.commit or git_commit(), cells, a.notes)
             print(markdown_table(load([a.out])))
+        elif a.cmd == "unpack":
+            print(unpack_log(a.log, a.out_dir))
         elif a.cmd == "table":
             print(markdown_table(load(a.files)))
         else:

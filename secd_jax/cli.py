@@ -8,6 +8,7 @@
     secd eval --checkpoint runs/quickstart/best.npz --eval.num_episodes=1000 --eval.inference_delay=2
     secd demos --task conveyor_cup --episodes 200 --out data/conveyor.hdf5
     secd render --demos data/conveyor.hdf5 --episode 0 --out ep0.mp4
+    secd diagnose --checkpoint runs/quickstart/best.npz [--episodes 200] [--out DIR] [--demos PATH]
 Overrides are dotted config paths (see secd_jax.config); `--x=y` and `x=y` are both accepted.
 """
 
@@ -111,7 +112,7 @@ def cmd_eval(argv: list[str]) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    commands = {"train": cmd_train, "eval": cmd_eval, "demos": None, "render": None}
+    commands = {"train": cmd_train, "eval": cmd_eval, "demos": None, "render": None, "diagnose": None}
     if not argv or argv[0] in ("-h", "--help") or argv[0] not in commands:
         print(__doc__)
         return 0 if argv and argv[0] in ("-h", "--help") else 2
@@ -125,6 +126,10 @@ def main(argv: list[str] | None = None) -> int:
         from envs import render
 
         return render.main(rest)
+    if name == "diagnose":  # imported before mujoco loads, so its MUJOCO_GL=egl default takes effect
+        from secd_jax import diagnose
+
+        return diagnose.main(rest)
     return commands[name](rest)
 
 

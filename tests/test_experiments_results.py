@@ -59,3 +59,15 @@ def test_bad_inputs_are_named(tmp_path, capsys):
     (tmp_path / "bad.json").write_text("{}")
     with pytest.raises(ValueError, match="not a results file"):
         results.load([tmp_path / "bad.json"])
+
+
+def test_a_remote_log_unpacks_into_a_run_directory(tmp_path):
+    run = _fake_run(tmp_path, [[0.1, 0.4, 0.3]])
+    log = tmp_path / "remote.log"
+    evals = [l for l in (run / "metrics.jsonl").read_text().splitlines() if '"kind": "eval"' in l]
+    log.write_text("[secd] training...\n" + "\n".join(evals) + "\nCONFIG " + json.dumps(json.loads((run / "config.json").read_text())) + "\n")
+    out = results.unpack_log(log, tmp_path / "unpacked")
+    assert results.cell_from_run(out)["per_seed"][0]["curve"] == results.cell_from_run(run)["per_seed"][0]["curve"]
+    (tmp_path / "empty.log").write_text("nothing\n")
+    with pytest.raises(ValueError, match="no CONFIG"):
+        results.unpack_log(tmp_path / "empty.log", tmp_path / "x")

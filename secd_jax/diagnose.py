@@ -1,0 +1,938 @@
+"""Diagnostics for a trained closed-loop policy that fails: `secd diagnose --checkpoint RUN/best.npz`.
+
+Each diagnostic is a function that returns a JSON-serialisable dict:
+
+    expert_parity(env)                      the scripted expert through the ONE evaluator vs through the
+                                            demo generator (same expert, two harnesses: they must agree)
+    open_loop_error(prep, params, tr, va)   the policy's chunk error on demonstration windows, train vs
+                                            held-out split, in action units, per action group
+    replay_demos(env, path)                 recorded actions replayed open loop from the recorded first
+                                            state: determinism and action scaling
+    data_consistency(env, path, keys)       observation field order in the file, the dataset and the env;
+                                            recorded obs vs the env's obs of the recorded state; the
+                                            normaliser round trip
+    failure_phases(env, rollout)            where each failed Cup Place episode went wrong
+    learning_curves(run_dirs, png)          success vs step per run and seed, Wilson band shaded
+    contact_sheets(env, rollout, dir)       PNG contact sheets of the first failing episodes
+
+`main(argv)` (prog "secd diagnose") loads a checkpoint, runs them all and writes DIR/diagnose.json:
+
+    secd diagnose --checkpoint RUN/best.npz [--episodes 200] [--out DIR] [--seed-index 0] [--demos PATH]
+
+State rows everywhere are the evaluator's / demo writer's layout concat(qpos, qvel, mocap_pos) [S];
+the qpos layout is that of `envs.gripper` (robot 8, then 7 per cup).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import inspect
+import json
+import math
+import os
+import pathlib
+import sys
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+# Cup Place phase thresholds (metres / R_zz), see `failure_phases`.
+LIFT_HEIGHT = 0.02  # the cup counts as lifted once its centre is this far above its resting height
+UPRIGHT_RZZ = 0.95  # the success predicate's uprightness bound
+# Action groups of the gripper envs' 10-D action (envs.gripper): dpos, rot6d, gripper closure.
+RESET_TOL = 1e-6  # a float32 state written as float64: 0.065 comes back as 0.0649999976
+ACTION_GROUPS = {"dpos": (0, 3), "rot6d": (3, 9), "gripper": (9, 10)}
+PHASES = ("success", "never_grasped", "tipped", "timed_out_near_goal", "held_at_timeout", "released_off_coaster",
+          "dropped")
+
+
+def _py(x: Any) -> Any:
+    """Nested numpy / jax values -> plain Python (json.dumps-able); non-finite floats -> None."""
+    if isinstance(x, Mapping):
+        return {str(k): _py(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_py(v) for v in x]
+    if hasattr(x, "shape") and hasattr(x, "dtype"):
+        x = np.asarray(x)
+        return _py(x.tolist()) if x.ndim else _py(x.item())
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    if isinstance(x, np.generic):
+        return _py(x.item())
+    return x
+
+
+def _wilson(successes: int, trials: int) -> list[float]:
+    from secd_jax import evaluate
+
+    return list(evaluate.wilson_interval(int(successes), int(trials)))
+
+
+def _layout(env) -> dict[str, int]:
+    m = env.mj_model
+    return {"qpos": int(m.nq), "qvel": int(m.nv), "mocap_pos": int(3 * m.nmocap)}
+
+
+def _split_state(states: np.ndarray, layout: Mapping[str, int]):
+    """states [..., S] -> qpos [..., nq], qvel [..., nv], mocap_pos [..., nmocap * 3]."""
+    nq, nv = layout["qpos"], layout["qvel"]
+    return states[..., :nq], states[..., nq:nq + nv], states[..., nq + nv:nq + nv + layout["mocap_pos"]]
+
+
+# ------------------------------------------------------------------------------------ expert parity
+def expert_parity(env, *, num_episodes: int = 64, n_execute: int = 8, seed: int = 100_000,
+                  batch: int | None = None) -> dict[str, Any]:
+    """The scripted expert (noise 1.0, as for the demonstrations) in the closed-loop evaluator vs in
+    `envs.demos.generate`, success rates side by side with 95% Wilson intervals.
+
+    Both harnesses run the same expert on the same env; a gap between them is a harness bug (episode
+    length, termination, the n_execute cadence, state freezing), not a policy problem. The evaluator
+    runs `num_episodes` fixed-seed episodes (`EvalConfig(seed=seed)`); `generate` keeps drawing batches
+    until it has `num_episodes` successes, so its rate is successes / attempts over every attempt.
+    `agree` is True when the two intervals overlap.
+    """
+    import jax
+
+    from envs import demos, experts
+    from secd_jax import evaluate
+
+    expert = experts.make_expert(env)
+    planner = evaluate.expert_planner(lambda state, key: expert(state, key, 1.0))
+    cfg = evaluate.EvalConfig(num_episodes=num_episodes, n_execute=n_execute, seed=seed)
+    res = jax.device_get(evaluate.make_rollout(env, planner, cfg)(None, evaluate.episode_keys(cfg)))
+    k = int(np.asarray(res["success"]).sum())
+    lengths = np.asarray(res["length"])
+    _, stats = demos.generate(env, num_episodes, batch=batch or num_episodes, seed=seed, noise=1.0, progress=False)
+    ev = {"episodes": num_episodes, "successes": k, "success_rate": k / num_episodes,
+          "success_ci95": _wilson(k, num_episodes), "mean_length": float(lengths.mean()),
+          "mean_length_success": float(lengths[np.asarray(res["success"])].mean()) if k else None}
+    gen = {"attempts": int(stats["attempts"]), "successes": int(stats["successes"]),
+           "success_rate": float(stats["success_rate"]),
+           "success_ci95": _wilson(stats["successes"], stats["attempts"])}
+    agree = ev["success_ci95"][0] <= gen["success_ci95"][1] and gen["success_ci95"][0] <= ev["success_ci95"][1]
+    return _py({"env": env.name, "noise": 1.0, "seed": seed, "evaluator": ev, "generator": gen, "agree": bool(agree)})
+
+
+# ---------------------------------------------------------------------------------- open-loop error
+def _window_errors(err: np.ndarray, n_obs: int, n_execute: int) -> dict[str, Any]:
+    """err [W, H, Da] (prediction - recorded, action units) -> RMSE / mean |error| per segment and group."""
+    h, da = err.shape[1], err.shape[2]
+    segments = {"executed": (n_obs - 1, min(h, n_obs - 1 + n_execute)), "chunk": (0, h)}
+    groups = {"all": (0, da), **(ACTION_GROUPS if da == 10 else {})}
+    out = {}
+    for seg, (t0, t1) in segments.items():
+        out[seg] = {g: {"rmse": float(np.sqrt(np.mean(err[:, t0:t1, a:b] ** 2))),
+                        "mae": float(np.mean(np.abs(err[:, t0:t1, a:b])))} for g, (a, b) in groups.items()}
+    out["executed_plan_indices"] = list(segments["executed"])  # half-open [first, end)
+    return out
+
+
+def open_loop_error(prep, params, train_store, val_store, *, num_windows: int = 256, key, n_execute: int = 8,
+                    batch_size: int = 64) -> dict[str, Any]:
+    """Open-loop chunk error of `params` on demonstration windows of the training and validation splits.
+
+    prep: `secd_jax.experiment.Prepared` (policy + normalisers); train_store / val_store: the
+    `secd_jax.data.split_store` halves of `load_dataset(path, obs_keys=prep.obs_keys)` (val may be None).
+    Windows are the trainer's (DP windows, no temporal offset, the chunk starting at the first
+    observation frame): obs [W, n_obs, Do] are normalised with the run's obs normaliser, ONE sample per
+    window is unnormalised with the action normaliser and compared with the recorded actions [W, H, Da].
+    Up to `num_windows` windows per split (all when there are fewer, else drawn without replacement).
+
+    Reported in action units (dpos in [-1, 1] action units, rot6d entries, gripper closure) for the
+    executed part of the chunk (plan indices n_obs-1 .. n_obs-1+n_execute-1, what the evaluator runs)
+    and for the whole chunk, overall and per action group. A train error far below the validation error
+    means memorising; both high means underfitting (or a data / normaliser bug, see data_consistency).
+    """
+    import jax
+    import jax.numpy as jnp
+
+    from secd_jax import data as data_lib, normalizer
+
+    policy = prep.policy
+    obs_norm, action_norm = prep.normalizers["obs"], prep.normalizers["action"]
+    sample = jax.jit(lambda p, o, k: policy.sample_fn(p, o, k))
+    out: dict[str, Any] = {"num_windows_requested": num_windows, "n_execute": n_execute, "units": "action"}
+    for name, store, k_split in (("train", train_store, 0), ("val", val_store, 1)):
+        if store is None:
+            out[name] = None
+            continue
+        if store.image_keys:
+            raise ValueError(f"open_loop_error handles state observations only; the store has images {store.image_keys}")
+        # Actions stay raw (only obs are normalised): the targets are exactly the recorded actions.
+        ds = data_lib.to_device(store, horizon=policy.horizon, n_obs_steps=policy.n_obs_steps)
+        ds = data_lib.normalize_dataset(ds, obs_norm, None)
+        k_pick, k_sample = jax.random.split(jax.random.fold_in(key, k_split))
+        w = ds.num_windows
+        ids = np.arange(w) if w <= num_windows else np.sort(np.asarray(
+            jax.random.choice(k_pick, w, (num_windows,), replace=False)))
+        errs = []
+        for i in range(0, len(ids), batch_size):
+            chunk = ids[i:i + batch_size]
+            # pad to a fixed batch so every call hits one compiled program
+            padded = np.concatenate([chunk, np.full(batch_size - len(chunk), chunk[0])]).astype(np.int32)
+            batch = data_lib.gather_windows(ds, jnp.asarray(padded))
+            pred = sample(params, batch["obs"], jax.random.fold_in(k_sample, i))
+            pred = normalizer.unnormalize(action_norm, pred)
+            errs.append(np.asarray(pred - batch["actions"], np.float64)[:len(chunk)])
+        err = np.concatenate(errs)
+        out[name] = {"episodes": store.num_episodes, "windows": int(len(ids)), "windows_available": w,
+                     **_window_errors(err, policy.n_obs_steps, n_execute)}
+    if out.get("train") and out.get("val"):
+        tr, va = out["train"]["executed"]["all"]["rmse"], out["val"]["executed"]["all"]["rmse"]
+        out["val_over_train_rmse"] = va / tr if tr > 0 else None
+    return _py(out)
+
+
+# ------------------------------------------------------------------------- state restoration / obs
+# The observation field that holds the position controller's TCP set-point (a controller state, not
+# part of the simulator state rows): taken from the demo file where one is needed.
+SETPOINT_KEY = "tcp_setpoint"
+
+
+def _obs_args(env) -> tuple[str, ...]:
+    """Names of `env.obs_dict`'s arguments after (qpos, qvel): what besides the simulator state the
+    observation is computed from. Known: goal (Cup Place's coaster xy), setpoint (the TCP set-point)."""
+    names = tuple(inspect.signature(env.obs_dict).parameters)[2:]
+    unknown = [n for n in names if n not in ("goal", "setpoint")]
+    if unknown:
+        raise TypeError(f"{env.name}.obs_dict takes {unknown}, which secd_jax.diagnose does not know how to supply")
+    return names
+
+
+def _obs_fields(env, qpos, qvel, mocap, setpoint):
+    """The env's observation dict {key: [size]} of one state (qpos [nq], qvel [nv], mocap [3 nmocap],
+    setpoint [3]: the TCP set-point, used only by envs that observe it)."""
+    extra = {"goal": lambda: mocap.reshape(-1, 3)[0, :2], "setpoint": lambda: setpoint}
+    return env.obs_dict(qpos, qvel, *[extra[n]() for n in _obs_args(env)])
+
+
+def _flat_obs(env, fields: Mapping[str, Any]):
+    """The flat observation as the envs build it (the obs dict's values in its own order)."""
+    import jax.numpy as jnp
+
+    return jnp.concatenate([jnp.asarray(v).reshape(-1) for v in fields.values()]).astype(jnp.float32)
+
+
+def reset_convention_error(env, state_row: np.ndarray) -> float:
+    """How far a state row [S] is from a state `env.reset` produces (robot at rest, hinges zero, fingers
+    open): 0 for the first row of every episode `envs.demos.generate` writes. Measured in qpos / qvel units."""
+    from envs import assets, gripper
+
+    qpos, qvel, _ = _split_state(np.asarray(state_row, np.float64), _layout(env))
+    return float(max(np.abs(qvel[:gripper.N_ROBOT_Q]).max(), np.abs(qpos[3:6]).max(),
+                     np.abs(qpos[6:8] - assets.FINGER_OPEN).max()))
+
+
+def restore_reset_state(env, template, state_row, setpoint=None):
+    """The env State whose physics is `state_row` [S] and whose info is what `env.reset` would have set.
+
+    Only qpos, qvel and mocap_pos are in a state row; the controller state in `info` (the TCP set-point,
+    the actuator targets `ctrl`, the last gripper command `grip`) is not. For the FIRST row of an episode
+    (a reset state) it follows from qpos: reset sets setpoint = TCP position, ctrl = home_ctrl(setpoint),
+    grip = 0. setpoint [3]: the recorded set-point where the file has one (None = the TCP position).
+    The goal is the coaster's mocap xy (Cup Place) or the fixed basket (Conveyor Cup, whose active cups
+    are the ones on the belt: reset parks the inactive ones beside it). info["rng"] (the expert's
+    per-episode randomisation) is not recoverable and not needed to replay recorded actions.
+    `template`: any State of the env (its mjx.Data supplies the derived fields, all zero after reset,
+    exactly as in the recorded episode). Pure; vmappable over rows.
+    """
+    import jax.numpy as jnp
+
+    from envs import gripper
+
+    lay = _layout(env)
+    nq, nv, nm = lay["qpos"], lay["qvel"], lay["mocap_pos"]
+    row = jnp.asarray(state_row)
+    dtype = template.data.qpos.dtype
+    qpos, qvel = row[:nq].astype(dtype), row[nq:nq + nv].astype(dtype)
+    sp = qpos[:3] if setpoint is None else jnp.asarray(setpoint).astype(dtype)
+    ctrl = gripper.home_ctrl(sp).astype(template.info["ctrl"].dtype)
+    repl = {"qpos": qpos, "qvel": qvel, "ctrl": ctrl}
+    mocap = row[nq + nv:nq + nv + nm].astype(dtype)
+    if nm:
+        repl["mocap_pos"] = mocap.reshape(-1, 3)
+    data = template.data.replace(**repl)
+    info = dict(template.info)
+    info.update(step=jnp.zeros_like(info["step"]), ctrl=ctrl, setpoint=sp.astype(info["setpoint"].dtype),
+                grip=jnp.zeros_like(info["grip"]), success=jnp.zeros_like(info["success"]),
+                truncated=jnp.zeros_like(info["truncated"]))
+    if "goal" in _obs_args(env):
+        info["goal"] = mocap.reshape(-1, 3)[0, :2].astype(info["goal"].dtype)
+    if "active" in info:  # Conveyor Cup: inactive cups are parked off the belt (|y| > belt half-width)
+        from envs import assets
+
+        n = info["active"].shape[0]
+        ys = jnp.stack([qpos[gripper.N_ROBOT_Q + 7 * i + 1] for i in range(n)])
+        active = jnp.abs(ys) < assets.BELT_HALF_WIDTH
+        info.update(active=active, is_pair=jnp.any(active[1:]) if n > 1 else jnp.zeros_like(info["is_pair"]),
+                    delivered=jnp.zeros_like(info["delivered"]), failed=jnp.zeros_like(info["failed"]))
+    obs = _flat_obs(env, _obs_fields(env, qpos, qvel, mocap, sp))
+    # metrics are logging only (step recomputes them): the template's are kept
+    return template.replace(data=data, obs=obs, reward=jnp.zeros_like(template.reward),
+                            done=jnp.zeros_like(template.done), info=info)
+
+
+def _env_meta(env, meta: Mapping[str, Any]) -> list[str]:
+    """Fields of env.config that differ from a demo file's env_args['env_kwargs'] (JSON-normalised)."""
+    mine = json.loads(json.dumps(dataclasses.asdict(env.config)))
+    theirs = json.loads(json.dumps(meta.get("env_kwargs", {})))
+    return sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k))
+
+
+# ------------------------------------------------------------------------------------- demo replay
+def replay_demos(env, demos_path, *, episodes: int = 8, tol: float = 1e-3) -> dict[str, Any]:
+    """Replay the recorded actions of the first `episodes` demos open loop from each demo's first state.
+
+    The simulator is restored to row 0 of `states` (qpos, qvel, mocap_pos) with the controller state a
+    reset leaves (`restore_reset_state`); the recorded actions [T, Da] are then stepped through
+    `env.step` in one jit(vmap(scan)). Per episode: max |replayed obs - recorded obs| over the T recorded
+    observations (overall and per field), the first step whose error exceeds `tol`, max |replayed qpos -
+    recorded qpos| and whether the replay succeeds too (success latched by the T-th step, as in the
+    recording).
+
+    An exact replay shows the simulator is deterministic and the recorded actions are in the units
+    `env.step` takes; a replay that drifts slowly is physics / batch-size round-off amplified by
+    contacts; one that fails from step 1 means the actions were scaled or ordered differently.
+    `limitation` says what restoration could not reproduce. The TCP set-point comes from the file's
+    obs/tcp_setpoint where it is recorded (else the TCP position, exact at a reset); the actuator targets
+    and the last gripper command are set as a reset leaves them, which is exact only when row 0 is a
+    reset state (`first_state_reset_error` ~ 0, true for files written by `envs.demos.generate`).
+    """
+    import jax
+    import jax.numpy as jnp
+
+    from envs import base, demos
+
+    f = demos.read_demos(str(demos_path))
+    eps = f["demos"][:episodes]
+    if not eps:
+        raise ValueError(f"{demos_path} holds no demos")
+    if any(e["states"] is None for e in eps):
+        raise ValueError(f"{demos_path}: demos without 'states' cannot be replayed")
+    layout = _layout(env)
+    nq = layout["qpos"]
+    meta_layout = f["env_args"].get("state_layout")
+    if meta_layout is not None and dict(meta_layout) != layout:
+        raise ValueError(f"{demos_path}: state_layout {meta_layout} does not match {env.name}'s {layout}")
+    lengths = np.array([len(e["actions"]) for e in eps])
+    t_max = int(lengths.max())
+    rows = np.stack([e["states"][0] for e in eps])
+    actions = np.zeros((len(eps), t_max, env.action_size), np.float32)
+    for i, e in enumerate(eps):
+        actions[i, :lengths[i]] = e["actions"]
+    slices = env.obs_slices()
+    # fields of the env's observation that the file records (an older file may lack some)
+    common = [k for k in env.obs_keys if all(k in e["obs"] for e in eps)]
+    missing = [k for k in env.obs_keys if k not in common]
+    rec = np.full((len(eps), t_max, sum(env.obs_sizes.values())), np.nan, np.float32)
+    for i, e in enumerate(eps):
+        for k in common:
+            rec[i, :lengths[i], slices[k]] = e["obs"][k]
+    reset_err = [reset_convention_error(env, r) for r in rows]
+    from_file = SETPOINT_KEY in common
+    setpoints = np.stack([e["obs"][SETPOINT_KEY][0] for e in eps]) if from_file else rows[:, :3]
+
+    template = base.jit_reset(env)(jax.random.PRNGKey(0))
+
+    def one(row, sp, acts):
+        s0 = restore_reset_state(env, template, row, sp)
+
+        def body(s, a):
+            s2 = env.step(s, a)
+            return s2, (s2.obs, s2.info["success"], s2.data.qpos)
+
+        _, (obs, succ, qpos) = jax.lax.scan(body, s0, acts)
+        return s0.obs, obs, succ, qpos
+
+    obs0, obs, succ, qpos = jax.device_get(jax.jit(jax.vmap(one))(
+        jnp.asarray(rows), jnp.asarray(setpoints, jnp.float32), jnp.asarray(actions)))
+    # replayed obs before action t: obs0 for t = 0, then the obs after action t - 1
+    replayed = np.concatenate([obs0[:, None], obs[:, :-1]], 1)
+    cols = np.concatenate([np.arange(slices[k].start, slices[k].stop) for k in common])
+    per_ep = []
+    for i, e in enumerate(eps):
+        T = int(lengths[i])
+        err = np.abs(replayed[i, :T].astype(np.float64) - rec[i, :T])
+        step_err = err[:, cols].max(-1)
+        over = np.flatnonzero(step_err > tol)
+        # recorded state row t (t >= 1) is the state after action t - 1: replayed qpos[t - 1]
+        q_err = np.abs(qpos[i, :T - 1].astype(np.float64) - np.asarray(e["states"])[1:T, :nq])
+        per_ep.append({
+            "episode": i, "steps": T,
+            "max_abs_obs_error": float(err[:, cols].max()),
+            "per_field_max_abs": {k: float(err[:, slices[k]].max()) for k in common},
+            "first_step_over_tol": int(over[0]) if over.size else None,
+            "max_abs_qpos_error": float(q_err.max()) if T > 1 else 0.0,
+            "recorded_success": bool(np.asarray(e["rewards"])[-1] > 0),
+            "replay_success": bool(succ[i, T - 1]),
+            "first_state_reset_error": reset_err[i],
+        })
+    limitation = ("info['rng'] (the expert's per-episode randomisation) is not in the file; it does not "
+                  "affect replaying recorded actions.")
+    if not from_file:
+        limitation += (f" The file records no {SETPOINT_KEY}: the TCP set-point was taken as the measured TCP "
+                       "position (exact for a reset state).")
+    if max(reset_err) > RESET_TOL:
+        limitation += (" Row 0 of some demos is not a reset state: their actuator targets (ctrl) and last "
+                       "gripper command were set as a reset leaves them, so their replay starts from a different "
+                       "controller state than the recording (see first_state_reset_error).")
+    if missing:
+        limitation += f" The file does not record the env's observation field(s) {missing}: not compared."
+    n_ok = sum(p["replay_success"] for p in per_ep)
+    return _py({
+        "demos": str(demos_path), "episodes": len(eps), "tol": tol,
+        "max_abs_obs_error": max(p["max_abs_obs_error"] for p in per_ep),
+        # velocities react most to contact round-off; positions say whether the replay went elsewhere
+        "max_abs_obs_error_without_velocities": max(
+            max(v for k, v in p["per_field_max_abs"].items() if not k.endswith("_vel")) for p in per_ep),
+        "replay_successes": n_ok, "recorded_successes": sum(p["recorded_success"] for p in per_ep),
+        "exact_within_tol": all(p["first_step_over_tol"] is None for p in per_ep),
+        "restoration": ("first state row; set-point " + (f"from obs/{SETPOINT_KEY}[0]" if from_file else "= TCP position")
+                        + ", ctrl = home_ctrl(set-point), grip = 0 (as reset leaves them); goal from mocap_pos"),
+        "fields_compared": common, "fields_missing_in_file": missing,
+        "limitation": limitation, "per_episode": per_ep,
+    })
+
+
+# -------------------------------------------------------------------------------- data consistency
+def _setpoint_checks(env, eps: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """Recorded TCP set-points vs the reset convention (row 0 = TCP position) and the controller's update
+    sp[t+1] = clip(sp[t] + action_scale * clip(dpos[t], -1, 1), workspace) (envs.gripper.action_to_ctrl)."""
+    cfg = env.config
+    first = max(float(np.abs(np.asarray(e["obs"][SETPOINT_KEY][0], np.float64) - np.asarray(e["states"][0][:3])).max())
+                for e in eps)
+    out: dict[str, Any] = {"source": "file", "first_row_vs_tcp_max_abs": first, "update_rule_max_abs_error": None}
+    if all(hasattr(cfg, k) for k in ("action_scale", "workspace_lo", "workspace_hi")):
+        err = 0.0
+        for e in eps:
+            sp = np.asarray(e["obs"][SETPOINT_KEY], np.float32)
+            dpos = np.clip(np.nan_to_num(np.asarray(e["actions"], np.float32)[:, :3], nan=0.0, posinf=0.0, neginf=0.0),
+                           -1.0, 1.0)
+            nxt = np.clip(sp[:-1] + np.float32(cfg.action_scale) * dpos[:-1], np.float32(cfg.workspace_lo),
+                          np.float32(cfg.workspace_hi))
+            if len(sp) > 1:
+                err = max(err, float(np.abs(nxt.astype(np.float64) - sp[1:]).max()))
+        out["update_rule_max_abs_error"] = err
+    return out
+
+
+def data_consistency(env, demos_path, obs_keys: Sequence[str], *, dataset_obs_keys: Sequence[str] | None = None,
+                     normalizers: Mapping[str, Any] | None = None, episodes: int = 8, tol: float = 1e-5
+                     ) -> dict[str, Any]:
+    """Observation field order and content across the demo file, the dataset and the env.
+
+    obs_keys: the fields the POLICY sees, in its order (the planner feeds the env observation's columns
+    `experiment.obs_indices(env, obs_keys)`); dataset_obs_keys: the order the training dataset was
+    built with (`load_dataset(path, obs_keys=...)`, default obs_keys): the two must give the same
+    columns. Checks, for the first `episodes` demos:
+      orders       env_args['obs_keys'], each demo's obs group names (HDF5 lists them alphabetically:
+                   reported, compared as sets), the dataset's keys and the env's `obs_slices()`;
+      fields       recorded obs/<key>[t] vs `env.obs_dict` of the recorded state row t, field by field,
+                   and the env's flat observation sliced by `obs_slices()` (catches a flat order that
+                   differs from obs_sizes);
+      setpoint     for envs that observe their TCP set-point (controller state, not in the state rows):
+                   the recorded one is used for the fields above and checked against the controller's
+                   update sp[t+1] = clip(sp[t] + action_scale * dpos[t]) (the action scale, from the file
+                   alone) and, as a warning, against the reset convention at row 0;
+      dataset      the dataset's state vector of every frame vs the policy's columns of the env
+                   observation computed from the recorded states;
+      env_config   env_args['env_kwargs'] vs the env's config (demos from another task setting);
+      normalizers  (if given) their widths and `unnormalize(normalize(x)) == x` on the dataset within a
+                   float32 bound (4 eps (|x| + |offset / scale|) per element).
+    `ok` is True when every check passes; `mismatches` lists the failures in words, `warnings` what is
+    unusual but not wrong.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    from envs import demos
+    from secd_jax import data as data_lib, experiment, normalizer
+
+    obs_keys = tuple(obs_keys)
+    ds_keys = tuple(obs_keys if dataset_obs_keys is None else dataset_obs_keys)
+    f = demos.read_demos(str(demos_path))
+    meta, eps = f["env_args"], f["demos"][:episodes]
+    slices = env.obs_slices()
+    mismatches: list[str] = []
+    warnings: list[str] = []
+    file_keys = list(meta.get("obs_keys", []))
+    group_keys = [list(e["obs"]) for e in eps]
+    if file_keys and file_keys != list(env.obs_keys):
+        mismatches.append(f"file env_args obs_keys {file_keys} != env obs order {list(env.obs_keys)}")
+    for i, g in enumerate(group_keys):
+        if set(g) != set(env.obs_keys):
+            mismatches.append(f"demo {i} obs groups {sorted(g)} != env fields {sorted(env.obs_keys)}")
+    for k, n in meta.get("obs_sizes", {}).items():
+        if k in env.obs_sizes and int(n) != env.obs_sizes[k]:
+            mismatches.append(f"file obs_sizes[{k}] = {n} but the env's is {env.obs_sizes[k]}")
+    config_diff = _env_meta(env, meta)
+    if config_diff:
+        mismatches.append(f"demo env config differs from the env's in {config_diff}")
+
+    # recorded obs vs the env's observation of the recorded states (no physics: obs are functions of state)
+    layout = _layout(env)
+    present = [k for k in env.obs_keys if all(k in e["obs"] for e in eps)]
+    rows = np.concatenate([np.asarray(e["states"]) for e in eps])  # every checked frame: one call, one compile
+    q, v, m = (jnp.asarray(a, jnp.float32) for a in _split_state(rows, layout))
+    setpoint_report = None
+    sp = q[:, :3]
+    if "setpoint" in _obs_args(env):
+        # The set-point is controller state, not in the state rows: the recorded one stands in, and is
+        # checked against the reset convention (row 0) and the controller's own update rule.
+        if SETPOINT_KEY in present:
+            sp = jnp.asarray(np.concatenate([e["obs"][SETPOINT_KEY] for e in eps]), jnp.float32)
+            setpoint_report = _setpoint_checks(env, eps)
+            if setpoint_report["first_row_vs_tcp_max_abs"] > RESET_TOL:  # data that starts mid-episode
+                warnings.append(f"recorded {SETPOINT_KEY} at row 0 is not the TCP position (off by "
+                                f"{setpoint_report['first_row_vs_tcp_max_abs']:.3g}): episodes do not start at a reset")
+            rec_err = setpoint_report.get("update_rule_max_abs_error")
+            if rec_err is not None and rec_err > tol:
+                mismatches.append(f"recorded {SETPOINT_KEY}[t+1] != clip({SETPOINT_KEY}[t] + action_scale * dpos[t]) "
+                                  f"by up to {rec_err:.3g}: actions and set-points disagree on the action scale")
+        else:
+            mismatches.append(f"{env.name} observes its TCP set-point but the file records no obs/{SETPOINT_KEY}")
+    fields_fn = jax.jit(jax.vmap(lambda q, v, m, s: _obs_fields(env, q, v, m, s)))
+    flat_fn = jax.jit(jax.vmap(lambda q, v, m, s: _flat_obs(env, _obs_fields(env, q, v, m, s))))
+    fields = jax.device_get(fields_fn(q, v, m, sp))
+    flat = np.asarray(flat_fn(q, v, m, sp))
+    field_err: dict[str, Any] = {k: None for k in env.obs_keys}
+    flat_err: dict[str, Any] = {k: None for k in env.obs_keys}
+    for k in present:
+        recd = np.concatenate([np.asarray(e["obs"][k], np.float64) for e in eps])
+        mine = np.asarray(fields[k], np.float64).reshape(len(rows), -1)
+        if mine.shape != recd.shape or flat[:, slices[k]].shape != recd.shape:
+            mismatches.append(f"recorded obs/{k} is {list(recd.shape[1:])}-D, the env's {mine.shape[1]}-D")
+            continue
+        field_err[k] = float(np.abs(mine - recd).max())
+        flat_err[k] = float(np.abs(flat[:, slices[k]] - recd).max())
+        if field_err[k] > tol:
+            mismatches.append(f"recorded obs/{k} differs from env.obs_dict of the recorded state by {field_err[k]:.3g}")
+        if flat_err[k] > tol:
+            mismatches.append(f"the env's flat obs at obs_slices()[{k!r}] differs from recorded obs/{k} by "
+                              f"{flat_err[k]:.3g} (flat order != obs_sizes order?)")
+
+    # the dataset's state vector vs the columns the planner feeds the policy
+    try:
+        store = data_lib.load_dataset(demos_path, obs_keys=ds_keys)
+    except ValueError as exc:  # e.g. a field the policy sees is not in the file
+        mismatches.append(f"the dataset cannot be built with obs_keys {list(ds_keys)}: {exc}")
+        return _py({"demos": str(demos_path), "episodes_checked": len(eps), "tol": tol, "ok": False,
+                    "mismatches": mismatches, "warnings": warnings, "orders": {"file_env_args": file_keys,
+                    "file_obs_groups": group_keys[0] if group_keys else [], "dataset": None,
+                    "policy": list(obs_keys), "env": list(slices)}, "field_max_abs_error": field_err,
+                    "flat_obs_max_abs_error": flat_err, "setpoint": setpoint_report,
+                    "env_config_differences": config_diff})
+    idx = experiment.obs_indices(env, obs_keys)
+    ds_err = 0.0
+    n_check = min(len(eps), store.num_episodes)
+    state_obs = store.state_obs()
+    if state_obs.shape[1] != len(idx):
+        mismatches.append(f"dataset state vector is {state_obs.shape[1]}-D, the policy's env columns {len(idx)}-D")
+        ds_err = None
+    else:
+        # against the env's observation computed from the recorded states (what the planner would slice)
+        offsets = np.concatenate([[0], np.cumsum([len(e["states"]) for e in eps])])
+        for j in range(n_check):
+            lo, hi = int(store.episode_starts[j]), int(store.episode_ends[j])
+            env_obs = flat[offsets[j]:offsets[j + 1]][:, idx].astype(np.float64)
+            if env_obs.shape != state_obs[lo:hi].shape:
+                mismatches.append(f"dataset episode {j} has {hi - lo} frames, demo {j} {len(env_obs)}")
+                continue
+            ds_err = max(ds_err, float(np.abs(state_obs[lo:hi] - env_obs).max()))
+        if ds_err > tol:
+            col = [f"{k}" for k in ds_keys]
+            mismatches.append(f"dataset columns (order {col}) differ from the env observation's policy columns "
+                              f"(order {list(obs_keys)}) by {ds_err:.3g}")
+
+    norm_report = None
+    if normalizers is not None:
+        norm_report = {}
+        for name, x in (("obs", state_obs), ("action", store.actions)):
+            p = normalizers[name]
+            scale, offset = np.asarray(p["scale"], np.float64), np.asarray(p["offset"], np.float64)
+            if scale.shape[-1] != x.shape[-1]:
+                mismatches.append(f"{name} normaliser is {scale.shape[-1]}-D, the dataset's {name} {x.shape[-1]}-D")
+                norm_report[name] = {"ok": False, "width": int(scale.shape[-1]), "data_width": int(x.shape[-1])}
+                continue
+            x32 = np.asarray(x, np.float32)
+            y = np.asarray(normalizer.normalize(p, x32))
+            back = np.asarray(normalizer.unnormalize(p, y), np.float64)
+            err = np.abs(back - x32)
+            with np.errstate(divide="ignore", invalid="ignore"):  # a zero scale has no inverse: it fails below
+                bound = 4 * np.finfo(np.float32).eps * (np.abs(x32) + np.abs(offset / scale)) + 1e-30
+                ratio = float((err / bound).max())
+            ok = bool((err <= bound).all())
+            if not ok:
+                mismatches.append(f"{name} normaliser round trip off by up to {float(err.max()):.3g}")
+            norm_report[name] = {"ok": ok, "max_abs_error": float(err.max()), "max_error_over_bound": ratio,
+                                 "normalized_min": float(y.min()), "normalized_max": float(y.max())}
+
+    return _py({
+        "demos": str(demos_path), "episodes_checked": len(eps), "tol": tol, "ok": not mismatches,
+        "mismatches": mismatches, "warnings": warnings,
+        "orders": {"file_env_args": file_keys, "file_obs_groups": group_keys[0] if group_keys else [],
+                   "dataset": list(store.obs_keys), "policy": list(obs_keys), "env": list(slices)},
+        "field_max_abs_error": field_err, "flat_obs_max_abs_error": flat_err, "setpoint": setpoint_report,
+        "dataset_max_abs_error": ds_err,
+        "env_config_differences": config_diff, "normalizers": norm_report,
+    })
+
+
+# --------------------------------------------------------------------------------- failure phases
+def failure_phases(env, rollout_result: Mapping[str, Any]) -> dict[str, Any]:
+    """Where each episode of a `make_rollout(..., record_qpos=True)` rollout went wrong (Cup Place).
+
+    rollout_result: states [E, T, S] (qpos, qvel, mocap_pos after each step; rows after an episode ended
+    repeat its final state), length [E], success [E]. Per episode, with z the cup centre height, rest
+    the height of an upright cup standing on the table (assets.CUP_HALF_HEIGHT), d the final cup-coaster
+    distance in xy, R_zz the final uprightness, "held" = not `gripper.cup_released` and the final step
+    t_end = length - 1, the FIRST matching category of:
+
+      success               the rollout's latched success
+      never_grasped         max z over the episode <= rest + LIFT_HEIGHT (2 cm): never lifted
+                            (a cup knocked over without being lifted lands here, flagged tipped_at_end)
+      tipped                lifted, and at the end R_zz <= 0.95 (not upright)
+      timed_out_near_goal   lifted, upright, d < success_radius at the end, yet no success: still held,
+                            still moving or not resting on the table
+      held_at_timeout       lifted, upright, d >= success_radius, still held at the end (carried, or set
+                            down in the wrong place without letting go)
+      released_off_coaster  lifted, upright, d >= success_radius, released, and the last release (a held
+                            step followed by a released one) happened with the fingers opened clear of
+                            the cup while z <= rest + LIFT_HEIGHT: set down and let go in the wrong place
+      dropped               lifted, upright, d >= success_radius, released, any other way: the grip was
+                            lost while the fingers were still closed (the TCP moved off the cup), or the
+                            fingers opened with the cup still lifted, or no held step preceded the release
+
+    Every episode gets exactly one category. Other envs: success / failure counts only
+    (`classified` False). Also returned: the final distance statistics over all and failed episodes.
+    """
+    import jax
+
+    from envs import assets, gripper
+
+    res = {k: np.asarray(v) for k, v in rollout_result.items()}
+    success = res["success"].astype(bool)
+    n = int(success.shape[0])
+    counts_sf = {"success": int(success.sum()), "failure": int(n - success.sum())}
+    if env.name != "cup_place":
+        return _py({"env": env.name, "classified": False, "episodes": n, "counts": counts_sf,
+                    "note": f"phase classification is defined for cup_place only; {env.name} gets success/failure counts"})
+    if "states" not in res:
+        raise ValueError("failure_phases needs a rollout made with make_rollout(..., record_qpos=True) (no 'states')")
+    states, length = res["states"], np.maximum(res["length"].astype(int), 1)
+    layout = _layout(env)
+    qpos, qvel, mocap = _split_state(states.astype(np.float32), layout)
+
+    def per_step(q, v):
+        pos, _, vel, rzz = gripper.cup_state(q, v, 0)
+        return pos, vel, rzz, ~gripper.cup_released(q, pos)
+
+    pos, vel, rzz, held = (np.asarray(a) for a in jax.device_get(jax.jit(jax.vmap(jax.vmap(per_step)))(qpos, qvel)))
+    goal = mocap[:, 0, :2]
+    rest, radius = assets.CUP_HALF_HEIGHT, env.config.success_radius
+    open_clear = qpos[..., 6] > assets.CUP_RADIUS + assets.FINGER_RADIUS + 0.005  # gripper.cup_released's bound
+    episodes, counts = [], {p: 0 for p in PHASES}
+    dists = np.empty(n)
+    for e in range(n):
+        T = int(length[e])
+        t = T - 1
+        z = pos[e, :T, 2]
+        d = float(np.linalg.norm(pos[e, t, :2] - goal[e]))
+        dists[e] = d
+        lifted = bool(z.max() > rest + LIFT_HEIGHT)
+        h = held[e, :T]
+        rel = np.flatnonzero(h[:-1] & ~h[1:]) + 1  # steps at which a held cup became released
+        t_rel = int(rel[-1]) if rel.size else None
+        if success[e]:
+            cat = "success"
+        elif not lifted:
+            cat = "never_grasped"
+        elif rzz[e, t] <= UPRIGHT_RZZ:
+            cat = "tipped"
+        elif d < radius:
+            cat = "timed_out_near_goal"
+        elif h[-1]:
+            cat = "held_at_timeout"
+        elif t_rel is not None and open_clear[e, t_rel] and z[t_rel] <= rest + LIFT_HEIGHT:
+            cat = "released_off_coaster"
+        else:
+            cat = "dropped"
+        counts[cat] += 1
+        episodes.append({"episode": e, "phase": cat, "length": T, "final_distance": d,
+                         "max_lift": float(z.max() - rest), "final_rzz": float(rzz[e, t]),
+                         "held_at_end": bool(h[-1]), "release_step": t_rel,
+                         "release_height": None if t_rel is None else float(z[t_rel] - rest),
+                         "final_speed": float(np.linalg.norm(vel[e, t])),
+                         "tipped_at_end": bool(rzz[e, t] <= UPRIGHT_RZZ)})
+    fail = ~success
+
+    def stats(x):
+        if x.size == 0:
+            return None
+        return {"mean": float(x.mean()), "median": float(np.median(x)), "min": float(x.min()), "max": float(x.max()),
+                "within_radius": float((x < radius).mean())}
+
+    return _py({"env": env.name, "classified": True, "episodes": n, "success_radius": radius,
+                "lift_height": LIFT_HEIGHT, "counts": counts,
+                "failure_fractions": {p: (counts[p] / int(fail.sum()) if fail.any() else 0.0) for p in PHASES if p != "success"},
+                "final_distance": {"all": stats(dists), "failed": stats(dists[fail])},
+                "per_episode": episodes})
+
+
+# -------------------------------------------------------------------------------- learning curves
+def _eval_rows(path: pathlib.Path) -> list[dict]:
+    rows = {}
+    for line in path.read_text().splitlines():
+        line = line.strip()
+        if not line:
+            continue
+        row = json.loads(line)
+        if row.get("kind") == "eval":
+            rows[int(row["step"])] = row  # a resumed run may log a step twice: the last one counts
+    return [rows[s] for s in sorted(rows)]
+
+
+def learning_curves(run_dirs: Sequence[Any], out_png) -> dict[str, Any]:
+    """Success rate vs training step of every run and seed (metrics.jsonl eval rows), Wilson band shaded.
+
+    run_dirs: run directories (each with metrics.jsonl); out_png: the plot (written when any run has an
+    evaluation). Returns the curves: per run and seed the steps, success rates and 95% interval bounds.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    runs = []
+    for rd in run_dirs:
+        rd = pathlib.Path(rd)
+        metrics = rd / "metrics.jsonl"
+        if not metrics.exists():
+            runs.append({"run": str(rd), "error": f"no metrics.jsonl in {rd}", "seeds": []})
+            continue
+        rows = _eval_rows(metrics)
+        n_seeds = max((len(r["per_seed"]) for r in rows), default=0)
+        seeds = []
+        for s in range(n_seeds):
+            pts = [(r["step"], r["per_seed"][s]) for r in rows if s < len(r["per_seed"])]
+            seeds.append({"seed": s, "step": [p[0] for p in pts],
+                          "success_rate": [p[1]["success_rate"] for p in pts],
+                          "ci95_low": [p[1]["success_ci95"][0] for p in pts],
+                          "ci95_high": [p[1]["success_ci95"][1] for p in pts],
+                          "episodes": [p[1].get("episodes") for p in pts]})
+        runs.append({"run": str(rd), "evaluations": len(rows), "seeds": seeds})
+    out = {"png": None, "runs": runs}
+    if any(s["step"] for r in runs for s in r["seeds"]):
+        fig, ax = plt.subplots(figsize=(6, 4), dpi=120)
+        for r in runs:
+            for s in r["seeds"]:
+                label = f"{pathlib.Path(r['run']).name} seed {s['seed']}"
+                line, = ax.plot(s["step"], s["success_rate"], marker="o", ms=3, lw=1.2, label=label)
+                ax.fill_between(s["step"], s["ci95_low"], s["ci95_high"], color=line.get_color(), alpha=0.2, lw=0)
+        ax.set_xlabel("optimiser step")
+        ax.set_ylabel("closed-loop success (95% Wilson band)")
+        ax.set_ylim(-0.02, 1.02)
+        ax.legend(fontsize=7, loc="best")
+        fig.tight_layout()
+        out_png = pathlib.Path(out_png)
+        out_png.parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(out_png)
+        plt.close(fig)
+        out["png"] = str(out_png)
+    return _py(out)
+
+
+# --------------------------------------------------------------------------------- contact sheets
+# The first failed attempt to create a render context in this process. MuJoCo 3.17 aborts the whole
+# process (libc++abi "recursive initialization") when a context is created again after one failed, so
+# a failure is remembered and reported instead of retried.
+_RENDER_FAILURE: list[str] = []
+
+
+def contact_sheets(env, rollout_result: Mapping[str, Any], out_dir, max_episodes: int = 4) -> dict[str, Any]:
+    """Contact-sheet PNGs of the first `max_episodes` failing episodes of a record_qpos rollout.
+
+    Rendering needs an OpenGL backend (MUJOCO_GL=egl or osmesa, read when mujoco is first imported);
+    without one the error is returned as {"error": ...} with the sheets written before it. After one
+    failure no later call in the same process tries to render again (see _RENDER_FAILURE).
+    """
+    from envs import render
+
+    res = {k: np.asarray(v) for k, v in rollout_result.items()}
+    if "states" not in res:
+        raise ValueError("contact_sheets needs a rollout made with make_rollout(..., record_qpos=True) (no 'states')")
+    failing = np.flatnonzero(~res["success"].astype(bool))[:max_episodes]
+    out: dict[str, Any] = {"episodes": failing.tolist(), "sheets": []}
+    if failing.size == 0:
+        out["note"] = "no failing episodes" if max_episodes > 0 else "max_episodes is 0"
+        return out
+    if _RENDER_FAILURE:
+        out["error"] = f"{_RENDER_FAILURE[0]} (an earlier render in this process failed; not retried)"
+        return out
+    out_dir = pathlib.Path(out_dir)
+    try:
+        for e in failing:
+            T = max(int(res["length"][e]), 1)
+            frames = render.render_states(env.mj_model, res["states"][e][:T], _layout(env), width=320, height=240)
+            path = out_dir / f"episode_{int(e)}_failure.png"
+            render.write_png(render.contact_sheet(frames), str(path))
+            out["sheets"].append(str(path))
+    except Exception as exc:  # no GL backend on this machine: report it, keep the other diagnostics
+        out["error"] = f"{type(exc).__name__}: {exc}".splitlines()[0]
+        _RENDER_FAILURE.append(out["error"])
+    return _py(out)
+
+
+# ------------------------------------------------------------------------------------------- main
+def find_demos(explicit: str | None, cfg, run_dir: pathlib.Path) -> tuple[pathlib.Path | None, list[str]]:
+    """The demonstrations file for the data diagnostics: --demos, else the config's task.demos, else
+    RUN/demos.hdf5 (where `secd train` generates them); (None, paths looked at) when none exists."""
+    looked = []
+    for cand in (explicit, cfg.task.demos, run_dir / "demos.hdf5"):
+        if cand:
+            p = pathlib.Path(cand)
+            looked.append(str(p))
+            if p.exists():
+                return p, looked
+            if cand is explicit:
+                raise SystemExit(f"secd diagnose: --demos {p} does not exist")
+    return None, looked
+
+
+def _summary_lines(report: Mapping[str, Any]) -> list[str]:
+    lines = []
+    ev = report["evaluation"]
+    lines.append(f"closed loop: {ev['successes']}/{ev['episodes']} successes (95% CI [{ev['success_ci95'][0]:.3f}, "
+                 f"{ev['success_ci95'][1]:.3f}]), mean length {ev['mean_length']:.1f}")
+    fp = report["failure_phases"]
+    if fp.get("classified"):
+        parts = ", ".join(f"{k} {v}" for k, v in fp["counts"].items() if v)
+        fd = fp["final_distance"]["failed"]
+        where = f"; failed episodes end {fd['median'] * 100:.1f} cm (median) from the goal" if fd else ""
+        lines.append(f"failure phases: {parts}{where}")
+    else:
+        lines.append(f"failure phases: {fp['counts']} ({fp['note']})")
+    cs = report["contact_sheets"]
+    lines.append(f"contact sheets: {len(cs['sheets'])} written" + (f"; skipped: {cs['error']}" if "error" in cs else "")
+                 + (f" ({cs['note']})" if "note" in cs else ""))
+    ep = report["expert_parity"]
+    lines.append(f"expert parity: evaluator {ep['evaluator']['success_rate']:.3f} {_ci(ep['evaluator'])} vs demo generator "
+                 f"{ep['generator']['success_rate']:.3f} {_ci(ep['generator'])}: {'agree' if ep['agree'] else 'DISAGREE'}")
+    data = report["data"]
+    if data.get("demos") is None:
+        lines.append(f"data diagnostics: {data['note']}")
+    else:
+        ol = report["open_loop_error"]
+        if "error" in ol:
+            lines.append(f"open-loop error: not run ({ol['error']})")
+        else:
+            tr = ol["train"]["executed"]["all"]["rmse"]
+            va = ol["val"]["executed"]["all"]["rmse"] if ol.get("val") else None
+            lines.append(f"open-loop RMSE of the executed chunk (action units): train {tr:.4f}, "
+                         + (f"val {va:.4f}" if va is not None else "no validation split"))
+        rp = report["replay_demos"]
+        lines.append(f"demo replay: {rp['replay_successes']}/{rp['episodes']} replays succeed "
+                     f"({rp['recorded_successes']} recorded), max |obs error| {rp['max_abs_obs_error']:.2e}")
+        dc = report["data_consistency"]
+        lines.append("data consistency: ok" if dc["ok"] else f"data consistency: {len(dc['mismatches'])} MISMATCH(ES): "
+                     + "; ".join(dc["mismatches"][:3]))
+    lc = report["learning_curves"]
+    n_eval = sum(r.get("evaluations", 0) for r in lc["runs"])
+    lines.append(f"learning curves: {n_eval} evaluation(s)" + (f" -> {lc['png']}" if lc["png"] else " (nothing to plot)"))
+    return lines
+
+
+def _ci(d: Mapping[str, Any]) -> str:
+    lo, hi = d["success_ci95"]
+    return f"[{lo:.3f}, {hi:.3f}]"
+
+
+def main(argv: list[str] | None = None) -> int:
+    # The GL backend is read when mujoco is first imported; default to EGL (as `secd render` does) so the
+    # contact sheets can render on a headless machine. Once mujoco is loaded the setting has no effect.
+    if "mujoco" not in sys.modules:
+        os.environ.setdefault("MUJOCO_GL", "egl")
+    p = argparse.ArgumentParser(prog="secd diagnose", description="Diagnostics of a trained closed-loop policy "
+                                "(see secd_jax.diagnose); writes DIR/diagnose.json and prints a summary.")
+    p.add_argument("--checkpoint", required=True, help="ckpt_*.npz or best.npz of a run directory")
+    p.add_argument("--episodes", type=int, default=200, help="closed-loop evaluation episodes")
+    p.add_argument("--out", help="output directory (default: the checkpoint's folder / diagnose)")
+    p.add_argument("--seed-index", type=int, default=0, help="which trained seed to diagnose")
+    p.add_argument("--demos", help="demonstrations HDF5 for the data diagnostics (default: task.demos or RUN/demos.hdf5)")
+    p.add_argument("--expert-episodes", type=int, default=64, help="episodes of the expert parity check")
+    p.add_argument("--replay-episodes", type=int, default=8, help="demos replayed open loop / checked for consistency")
+    p.add_argument("--windows", type=int, default=256, help="demonstration windows per split for the open-loop error")
+    p.add_argument("--sheets", type=int, default=4, help="contact sheets of failing episodes")
+    a = p.parse_args(argv)
+    for name in ("episodes", "expert_episodes", "replay_episodes", "windows"):
+        if getattr(a, name) < 1:
+            raise SystemExit(f"secd diagnose: --{name.replace('_', '-')} must be >= 1")
+
+    import jax
+
+    from secd_jax import checkpoint, config as config_lib, data as data_lib, evaluate, experiment
+
+    path = pathlib.Path(a.checkpoint)
+    if not path.exists() or not path.with_suffix(".json").exists():
+        raise SystemExit(f"secd diagnose: no checkpoint at {path} (needs {path.name} and {path.with_suffix('.json').name})")
+    arrays, meta = checkpoint.load(path)
+    cfg = config_lib.from_dict(meta["config"])
+    if not 0 <= a.seed_index < cfg.train.seeds:
+        raise SystemExit(f"secd diagnose: --seed-index must lie in [0, {cfg.train.seeds - 1}]")
+    run_dir = path.parent
+    out_dir = pathlib.Path(a.out) if a.out else run_dir / "diagnose"
+    out_dir.mkdir(parents=True, exist_ok=True)
+
+    prep = experiment.prepare_eval(cfg, experiment.normalizers_from_checkpoint(arrays, where=str(path)))
+    state = experiment.restore_state(arrays, prep.policy, cfg.train, where=str(path))
+    params = jax.tree.map(lambda x: x[a.seed_index], state.ema.params)
+    env = prep.env
+    report: dict[str, Any] = {"checkpoint": str(path), "step": meta["step"], "seed_index": a.seed_index,
+                              "task": cfg.task.name, "policy": prep.policy.name}
+
+    experiment.log(f"closed-loop evaluation: {a.episodes} episodes")
+    ecfg = dataclasses.replace(cfg.eval, num_episodes=a.episodes)
+    res = jax.device_get(evaluate.make_rollout(env, prep.planner, ecfg, record_qpos=True)(params, evaluate.episode_keys(ecfg)))
+    report["evaluation"] = _py(experiment.evaluation_summary(prep, res))
+    report["failure_phases"] = failure_phases(env, res)
+    report["contact_sheets"] = contact_sheets(env, res, out_dir / "sheets", max_episodes=a.sheets)
+
+    experiment.log(f"expert parity: {a.expert_episodes} episodes through the evaluator and the demo generator")
+    report["expert_parity"] = expert_parity(env, num_episodes=a.expert_episodes, n_execute=cfg.eval.n_execute,
+                                            seed=cfg.eval.seed)
+
+    demos_path, looked = find_demos(a.demos, cfg, run_dir)
+    if demos_path is None:
+        report["data"] = {"demos": None, "looked_at": looked,
+                          "note": f"no demonstrations file available (looked at {', '.join(looked)}): open-loop "
+                                  "error, demo replay and data consistency were not run; pass --demos PATH"}
+    else:
+        experiment.log(f"data diagnostics on {demos_path}")
+        same = str(demos_path) in {str(cfg.task.demos), str(run_dir / "demos.hdf5")}
+        report["data"] = {"demos": str(demos_path), "training_file": same,
+                          "note": "the run's own demonstrations: train/val is the training split" if same else
+                                  "not the run's demonstrations file: its split is not the one trained on"}
+        # consistency first: it reports a file that does not fit the env (e.g. a missing field) instead of raising
+        report["data_consistency"] = data_consistency(env, demos_path, prep.obs_keys, normalizers=prep.normalizers,
+                                                      episodes=a.replay_episodes)
+        report["replay_demos"] = replay_demos(env, demos_path, episodes=a.replay_episodes)
+        try:
+            store = data_lib.load_dataset(demos_path, obs_keys=prep.obs_keys)
+        except ValueError as exc:
+            report["open_loop_error"] = {"error": f"the policy's fields cannot be read from {demos_path}: {exc}"}
+        else:
+            train_store, val_store = data_lib.split_store(store)
+            report["open_loop_error"] = open_loop_error(prep, params, train_store, val_store, num_windows=a.windows,
+                                                        key=jax.random.PRNGKey(0), n_execute=cfg.eval.n_execute)
+    report["learning_curves"] = learning_curves([run_dir], out_dir / "learning_curves.png")
+
+    (out_dir / "diagnose.json").write_text(json.dumps(_py(report), indent=1) + "\n")
+    for line in _summary_lines(report):
+        print(line)
+    print(f"report: {out_dir / 'diagnose.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

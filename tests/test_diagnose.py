@@ -1,0 +1,462 @@
+"""secd diagnose: failure phases on hand-built trajectories, learning curves, contact sheets, state
+restoration, demo replay, data consistency, open-loop error, expert parity and the entry point.
+
+The MJX tests share one module fixture: 4 expert demonstrations of Cup Place (batch 4, seed 0) in a
+temporary HDF5 file, and a tiny SECD-D policy (down_dims (8, 16)) prepared on them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import pathlib
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import envs
+from envs import assets, demos
+from secd_jax import checkpoint, config as config_lib, data as data_lib, diagnose, experiment, normalizer, train
+from secd_jax.evaluate import EvalConfig, wilson_interval
+from secd_jax.policies.base import NetworkConfig
+from secd_jax.policies.secd import SECDConfig
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+TINY = SECDConfig(variant="D", num_candidates=2, network=NetworkConfig(down_dims=(8, 16), embed_dim=8, n_groups=4))
+GOAL = np.array([0.15, 0.0])
+REST = assets.CUP_HALF_HEIGHT
+OPEN, CLOSED = assets.FINGER_OPEN, 0.045  # 0.045: fingers resting on the cup (held by cup_released's rule)
+TIPPED = (np.cos(np.pi / 4), np.sin(np.pi / 4), 0.0, 0.0)  # 90 degrees about x: R_zz = 0
+
+
+# ------------------------------------------------------------------------- hand-built trajectories
+def _row(tcp, fingers, cup, quat=(1.0, 0.0, 0.0, 0.0), cup_vel=(0.0, 0.0, 0.0), goal=GOAL):
+    """One Cup Place state row: qpos [15] (tcp 3, hinges 3, fingers 2, cup 7), qvel [14], mocap [3]."""
+    qpos = np.concatenate([tcp, np.zeros(3), [fingers, fingers], cup, quat])
+    qvel = np.zeros(14)
+    qvel[8:11] = cup_vel
+    return np.concatenate([qpos, qvel, [goal[0], goal[1], 0.0]]).astype(np.float32)
+
+
+def _trajectories():
+    """(states [E, 6, 32], length [E], success [E], expected phase per episode)."""
+    start = np.array([-0.08, 0.0, REST])
+    high = lambda xy: np.array([xy[0], xy[1], REST + 0.07])  # noqa: E731
+    low = lambda xy: np.array([xy[0], xy[1], REST])  # noqa: E731
+    up = lambda p: p + np.array([0.0, 0.0, 0.15])  # noqa: E731
+    at_goal, off = GOAL, GOAL + np.array([0.05, 0.0])
+    mid = np.array([0.0, 0.0])
+    held = lambda c: _row(c, CLOSED, c)  # noqa: E731  (TCP at the cup centre, fingers on it)
+    lift = [held(start), held(high(start[:2]))]
+    eps = []
+    # never lifted: the cup stays where it was
+    eps.append(([_row(up(start), OPEN, start)] * 6, 6, False, "never_grasped"))
+    # the full task; the episode ends (length 5) when the last row repeats the final state
+    place = lift + [held(high(at_goal)), held(low(at_goal)), _row(low(at_goal), OPEN, low(at_goal))]
+    eps.append((place + [place[-1]], 5, True, "success"))
+    # the same placement, still held at the end: within the radius but no success
+    eps.append((lift + [held(high(at_goal)), held(low(at_goal)), held(low(at_goal)), held(low(at_goal))], 6, False,
+                "timed_out_near_goal"))
+    # set down 5 cm from the coaster and let go there
+    eps.append((lift + [held(high(off)), held(low(off)), _row(low(off), OPEN, low(off)),
+                        _row(up(low(off)), OPEN, low(off))], 6, False, "released_off_coaster"))
+    # lifted, then on its side at the end
+    side = np.array([0.0, 0.0, assets.CUP_RADIUS])
+    eps.append((lift + [held(high(mid)), _row(high(mid), OPEN, high(mid)), _row(high(mid), OPEN, side, TIPPED),
+                        _row(high(mid), OPEN, side, TIPPED)], 6, False, "tipped"))
+    # slipped out of closed fingers: the TCP rises while the cup falls back to the table
+    eps.append((lift + [held(high(mid)), _row(up(high(mid)), CLOSED, low(mid) + [0, 0, 0.02], cup_vel=(0, 0, -1)),
+                        _row(up(high(mid)), CLOSED, low(mid)), _row(up(high(mid)), CLOSED, low(mid))], 6, False,
+                "dropped"))
+    # fingers opened with the cup still 7 cm up
+    eps.append((lift + [held(high(mid)), _row(high(mid), OPEN, high(mid)), _row(high(mid), OPEN, low(mid)),
+                        _row(high(mid), OPEN, low(mid))], 6, False, "dropped"))
+    # carried, still in the gripper at the time limit
+    eps.append((lift + [held(high(mid))] * 4, 6, False, "held_at_timeout"))
+    # knocked over, never lifted
+    eps.append(([_row(up(start), OPEN, start)] * 3 + [_row(up(start), OPEN, side, TIPPED)] * 3, 6, False,
+                "never_grasped"))
+    # never lifted within its length (3); the rows after it (a lifted cup) must be ignored
+    eps.append(([_row(up(start), OPEN, start)] * 3 + [held(high(start[:2]))] * 3, 3, False, "never_grasped"))
+    states = np.stack([np.stack(e[0]) for e in eps])
+    return states, np.array([e[1] for e in eps]), np.array([e[2] for e in eps]), [e[3] for e in eps]
+
+
+def test_failure_phases_classifies_hand_built_episodes():
+    env = envs.make("cup_place")
+    states, length, success, expected = _trajectories()
+    out = diagnose.failure_phases(env, {"states": states, "length": length, "success": success})
+    json.dumps(out)
+    got = [e["phase"] for e in out["per_episode"]]
+    assert got == expected
+    # every episode in exactly one category, failures only in failure categories
+    assert sum(out["counts"].values()) == len(expected)
+    assert out["counts"]["success"] == int(success.sum())
+    assert sum(v for k, v in out["counts"].items() if k != "success") == int((~success).sum())
+    assert set(out["counts"]) == set(diagnose.PHASES)
+    knocked = out["per_episode"][8]
+    assert knocked["tipped_at_end"] and knocked["phase"] == "never_grasped"
+    # final distances from the final row within each episode's length
+    final = states[np.arange(len(length)), length - 1]
+    d = np.linalg.norm(final[:, 8:10] - GOAL, axis=-1)
+    np.testing.assert_allclose([e["final_distance"] for e in out["per_episode"]], d, atol=1e-6)
+    assert out["final_distance"]["all"]["mean"] == pytest.approx(d.mean(), abs=1e-6)
+    assert out["final_distance"]["failed"]["max"] == pytest.approx(d[~success].max(), abs=1e-6)
+    released = out["per_episode"][3]
+    assert released["release_step"] == 4 and released["release_height"] == pytest.approx(0.0, abs=1e-6)
+
+
+def test_failure_phases_of_other_envs_are_counts_only():
+    env = envs.make("conveyor_cup")
+    out = diagnose.failure_phases(env, {"success": np.array([True, False, False]), "length": np.array([3, 9, 9])})
+    assert out["classified"] is False and out["counts"] == {"success": 1, "failure": 2}
+    assert "cup_place only" in out["note"]
+
+
+def test_failure_phases_needs_recorded_states():
+    with pytest.raises(ValueError, match="record_qpos"):
+        diagnose.failure_phases(envs.make("cup_place"), {"success": np.array([False]), "length": np.array([3])})
+
+
+# --------------------------------------------------------------------------------- learning curves
+def _eval_row(step, rates, n=20):
+    return {"kind": "eval", "step": step, "per_seed": [
+        {"success_rate": r, "success_ci95": list(wilson_interval(round(r * n), n)), "episodes": n} for r in rates]}
+
+
+def test_learning_curves_from_metrics_file(tmp_path):
+    run = tmp_path / "run"
+    run.mkdir()
+    rows = [{"kind": "train", "step": 10, "loss": [1.0, 2.0]}, _eval_row(10, [0.1, 0.2]), _eval_row(20, [0.3, 0.4]),
+            _eval_row(20, [0.5, 0.6]),  # the same step logged again after a resume: the last row counts
+            _eval_row(30, [0.7, 0.8])]
+    (run / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    png = tmp_path / "out" / "curves.png"
+    out = diagnose.learning_curves([run, tmp_path / "missing"], png)
+    json.dumps(out)
+    assert out["png"] == str(png) and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    curves = out["runs"][0]
+    assert curves["evaluations"] == 3 and len(curves["seeds"]) == 2
+    s1 = curves["seeds"][1]
+    assert s1["step"] == [10, 20, 30] and s1["success_rate"] == [0.2, 0.6, 0.8]
+    assert s1["ci95_low"][1] == pytest.approx(wilson_interval(12, 20)[0])
+    assert "no metrics.jsonl" in out["runs"][1]["error"]
+    # nothing to plot: no PNG
+    empty = diagnose.learning_curves([tmp_path / "missing"], tmp_path / "none.png")
+    assert empty["png"] is None and not (tmp_path / "none.png").exists()
+
+
+# ---------------------------------------------------------------------------------- contact sheets
+def test_contact_sheets_report_render_errors_and_skip_successes(tmp_path, monkeypatch):
+    from envs import render
+
+    env = envs.make("cup_place")
+    states, length, success, _ = _trajectories()
+    res = {"states": states, "length": length, "success": np.ones_like(success)}
+    assert diagnose.contact_sheets(env, res, tmp_path)["note"] == "no failing episodes"
+
+    calls = []
+
+    def no_gl(*args, **kwargs):
+        calls.append(1)
+        raise RuntimeError("no OpenGL context\nsecond line")
+
+    monkeypatch.setattr(render, "render_states", no_gl)
+    monkeypatch.setattr(diagnose, "_RENDER_FAILURE", [])
+    out = diagnose.contact_sheets(env, dict(res, success=success), tmp_path, max_episodes=2)
+    assert out["error"] == "RuntimeError: no OpenGL context" and out["sheets"] == []
+    assert out["episodes"] == [0, 2]  # the first two failing episodes
+    # MuJoCo aborts the process on a second context after a failed one: later calls must not try
+    again = diagnose.contact_sheets(env, dict(res, success=success), tmp_path, max_episodes=2)
+    assert calls == [1] and "not retried" in again["error"]
+
+
+def test_contact_sheets_render_with_egl(tmp_path):
+    """A real render in a fresh process: MUJOCO_GL must be set before mujoco is first imported."""
+    script = (
+        "import json, sys, numpy as np\n"
+        "sys.path.insert(0, sys.argv[2])\n"
+        "import envs\n"
+        "from secd_jax import diagnose\n"
+        "from tests.test_diagnose import _trajectories\n"
+        "s, l, ok, _ = _trajectories()\n"
+        "out = diagnose.contact_sheets(envs.make('cup_place'), {'states': s[:1, :2], 'length': np.array([2]),"
+        " 'success': np.array([False])}, sys.argv[1], max_episodes=1)\n"
+        "print(json.dumps(out))\n"
+    )
+    env = dict(os.environ, MUJOCO_GL="egl", JAX_PLATFORMS="cpu")
+    proc = subprocess.run([sys.executable, "-c", script, str(tmp_path), str(ROOT)], capture_output=True, text=True,
+                          env=env, timeout=300, cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    if "error" in out:
+        pytest.skip(f"no EGL on this machine: {out['error']}")
+    import imageio.v2 as imageio
+
+    assert len(out["sheets"]) == 1
+    img = imageio.imread(out["sheets"][0])
+    assert img.ndim == 3 and img.shape[2] == 3 and img.std() > 0
+
+
+# ------------------------------------------------------------------------------ state restoration
+@pytest.mark.mjx
+@pytest.mark.parametrize("name", ["cup_place", "conveyor_cup"])
+def test_restore_reset_state_rebuilds_the_reset_state_from_its_row(name):
+    """The info a reset sets (set-point, ctrl, grip, goal, active cups) follows from its state row."""
+    env = envs.make(name)
+    reset = jax.jit(env.reset)
+    template = reset(jax.random.PRNGKey(123))
+    pairs = set()
+    for i in range(12):
+        s = reset(jax.random.PRNGKey(i))
+        row = np.concatenate([s.data.qpos, s.data.qvel, np.asarray(env.mocap_pos(s)).reshape(-1)])
+        assert diagnose.reset_convention_error(env, row) < diagnose.RESET_TOL
+        r = diagnose.restore_reset_state(env, template, row)
+        np.testing.assert_array_equal(r.obs, s.obs)
+        for k in ("ctrl", "setpoint", "grip", "goal", "step", "success"):
+            np.testing.assert_array_equal(r.info[k], s.info[k], err_msg=k)
+        for k in ("qpos", "qvel", "ctrl", "mocap_pos"):
+            np.testing.assert_array_equal(getattr(r.data, k), getattr(s.data, k), err_msg=k)
+        if "active" in s.info:
+            np.testing.assert_array_equal(r.info["active"], s.info["active"])
+            assert bool(r.info["is_pair"]) == bool(s.info["is_pair"])
+            pairs.add(bool(s.info["is_pair"]))
+    if name == "conveyor_cup":
+        assert pairs == {True, False}  # both kinds of episode were checked
+
+
+# --------------------------------------------------------------------------------- demo fixture
+@pytest.fixture(scope="module")
+def cup_demos(tiny_cup_place_demos):
+    """(env, path, episodes) of conftest's 4 Cup Place demonstrations (batch 4, seed 0)."""
+    return envs.make("cup_place"), tiny_cup_place_demos, demos.read_demos(str(tiny_cup_place_demos))["demos"]
+
+
+def _tiny_cfg(demos_path=None):
+    return config_lib.ExperimentConfig(
+        task=config_lib.TaskConfig(name="cup_place", num_demos=4, demos=None if demos_path is None else str(demos_path)),
+        policy=TINY,
+        train=train.TrainConfig(steps=200, batch_size=16, steps_per_iter=100, lr=3e-3, warmup=10),
+        eval=EvalConfig(num_episodes=2))
+
+
+@pytest.mark.mjx
+@pytest.mark.slow
+def test_replay_reproduces_demos_and_catches_scaled_actions(cup_demos, tmp_path):
+    """Demos 0-2 replayed open loop from their first state reproduce the recording; demo 3 with its dpos
+    halved must visibly diverge."""
+    # Measured on the 2-core dev machine (these 4 demos, seed 0, batch 4): demos 0 and 1 replay to
+    # 1.6e-6 in every field; demos 2 and 3 diverge after the grasp (steps 23 and 31) through float32
+    # round-off of a different compiled program amplified by contact: up to 1.0e-4 m in positions
+    # (fingers), 6.8e-5 m in cup_pos and 1.85e-2 m/s in cup_vel, and both still succeed. Replaying
+    # demo 2 alone (batch 1) gives 1.9e-2 m/s from step 28: batch-size round-off, not a restoration error.
+    env, path, eps = cup_demos
+    bad = [dict(e) for e in eps]
+    bad[3]["actions"] = np.asarray(eps[3]["actions"]).copy()
+    bad[3]["actions"][:, :3] *= 0.5
+    f = demos.read_demos(str(path))
+    bad_path = tmp_path / "scaled.hdf5"
+    demos.write_demos(str(bad_path), bad, f["env_args"])
+    out = diagnose.replay_demos(env, bad_path, episodes=4)
+    json.dumps(out)
+    assert out["episodes"] == 4 and out["recorded_successes"] == 4
+    assert "not a reset state" not in out["limitation"]
+    for p in out["per_episode"][:3]:
+        assert p["replay_success"], p
+        assert p["first_state_reset_error"] < diagnose.RESET_TOL
+        positions = max(v for k, v in p["per_field_max_abs"].items() if not k.endswith("_vel"))
+        assert positions < 1e-3, p
+        assert p["per_field_max_abs"]["goal_pos"] == 0.0
+    scaled = out["per_episode"][3]
+    assert scaled["per_field_max_abs"]["tcp_pos"] > 1e-2
+    assert scaled["first_step_over_tol"] is not None and scaled["first_step_over_tol"] <= 3
+    assert not out["exact_within_tol"]
+
+
+@pytest.mark.mjx
+def test_data_consistency_passes_on_the_file_and_catches_mismatches(cup_demos, tmp_path):
+    env, path, eps = cup_demos
+    store = data_lib.load_dataset(path, obs_keys=env.obs_keys)
+    norms = experiment.fit_normalizers(_tiny_cfg(path), store)
+    good = diagnose.data_consistency(env, path, env.obs_keys, normalizers=norms)
+    json.dumps(good)
+    assert good["ok"], good["mismatches"]
+    assert good["orders"]["env"] == list(env.obs_keys) == good["orders"]["dataset"]
+    assert max(good["field_max_abs_error"].values()) <= 1e-6 and good["dataset_max_abs_error"] == 0.0
+    assert good["normalizers"]["obs"]["ok"] and good["normalizers"]["action"]["ok"]
+
+    permuted = ("tcp_rot6d", "tcp_pos") + tuple(env.obs_keys[2:])
+    bad = diagnose.data_consistency(env, path, env.obs_keys, dataset_obs_keys=permuted)
+    assert not bad["ok"] and any("dataset columns" in m for m in bad["mismatches"])
+    assert bad["orders"]["dataset"] == list(permuted)
+
+    # a file whose recorded cup_pos does not match its states
+    tampered = [dict(e, obs=dict(e["obs"])) for e in eps]
+    tampered[1]["obs"]["cup_pos"] = np.asarray(eps[1]["obs"]["cup_pos"]) + 0.01
+    t_path = tmp_path / "tampered.hdf5"
+    demos.write_demos(str(t_path), tampered, demos.env_args(env))
+    t = diagnose.data_consistency(env, t_path, env.obs_keys)
+    assert not t["ok"] and t["field_max_abs_error"]["cup_pos"] == pytest.approx(0.01, abs=1e-6)
+    assert t["field_max_abs_error"]["tcp_pos"] <= 1e-6
+
+    # a normaliser with a zero scale (no inverse) and one of the wrong width
+    broken = normalizer.NormParams(dict(norms["action"]))
+    broken["scale"] = np.asarray(broken["scale"]).copy()
+    broken["scale"][0] = 0.0
+    narrow = normalizer.fit(store.state_obs()[:, :-1], "limits")
+    n = diagnose.data_consistency(env, path, env.obs_keys, normalizers={"obs": narrow, "action": broken})
+    assert not n["ok"] and not n["normalizers"]["action"]["ok"] and not n["normalizers"]["obs"]["ok"]
+    assert any(f"obs normaliser is {store.state_obs().shape[1] - 1}-D" in m for m in n["mismatches"])
+
+    # actions whose dpos disagrees with the recorded set-points (the action scale, from the file alone)
+    if diagnose.SETPOINT_KEY in env.obs_keys:
+        assert good["setpoint"]["update_rule_max_abs_error"] <= 1e-6
+        assert good["setpoint"]["first_row_vs_tcp_max_abs"] < diagnose.RESET_TOL and not good["warnings"]
+        scaled = [dict(e) for e in eps]
+        scaled[2]["actions"] = np.asarray(eps[2]["actions"]).copy()
+        scaled[2]["actions"][:, :3] *= 0.5
+        s_path = tmp_path / "scaled.hdf5"
+        demos.write_demos(str(s_path), scaled, demos.env_args(env))
+        sc = diagnose.data_consistency(env, s_path, env.obs_keys)
+        assert not sc["ok"] and any("action scale" in m for m in sc["mismatches"])
+
+    # a file written before the env observed its set-point: reported, not raised
+    if diagnose.SETPOINT_KEY in env.obs_keys:
+        older = [dict(e, obs={k: v for k, v in e["obs"].items() if k != diagnose.SETPOINT_KEY}) for e in eps]
+        o_path = tmp_path / "older.hdf5"
+        demos.write_demos(str(o_path), older, demos.env_args(env))
+        old = diagnose.data_consistency(env, o_path, env.obs_keys)
+        assert not old["ok"] and old["orders"]["dataset"] is None
+        assert any("records no obs/" in m for m in old["mismatches"])
+        assert any("cannot be built" in m for m in old["mismatches"])
+        assert old["field_max_abs_error"]["cup_pos"] <= 1e-6
+
+    # demos recorded with another env setting
+    other = envs.make("cup_place", success_radius=0.03)
+    assert "success_radius" in diagnose.data_consistency(other, path, env.obs_keys)["env_config_differences"]
+
+
+@pytest.mark.mjx
+def test_open_loop_error_is_in_action_units(cup_demos, tmp_path):
+    """Untrained SECD params (zero curve head) predict normalised 0, i.e. the midpoint of each action's
+    range: the gripper closure (recorded 0 or 1) is then off by exactly 0.5 everywhere and the rot6d
+    entries (recorded constant) by 0. Without unnormalising, the gripper error would not be 0.5."""
+    env, path, _ = cup_demos
+    prep = experiment.prepare(_tiny_cfg(path), tmp_path)
+    store = data_lib.load_dataset(path, obs_keys=prep.obs_keys)
+    tr, va = data_lib.split_store(store)
+    params = prep.policy.init(jax.random.PRNGKey(0))
+    out = diagnose.open_loop_error(prep, params, tr, va, num_windows=1000, key=jax.random.PRNGKey(1))
+    json.dumps(out)
+    for split in ("train", "val"):
+        o = out[split]
+        assert o["windows"] == o["windows_available"] > 0
+        assert o["executed_plan_indices"] == [1, 9]
+        for seg in ("executed", "chunk"):
+            g = o[seg]
+            assert g["gripper"]["mae"] == pytest.approx(0.5, abs=1e-6)
+            assert g["gripper"]["rmse"] == pytest.approx(0.5, abs=1e-6)
+            assert g["rot6d"]["rmse"] < 1e-6
+            assert np.isfinite(g["dpos"]["rmse"]) and g["dpos"]["rmse"] > 0
+            # the groups partition the 10 action dimensions
+            ms = (3 * g["dpos"]["rmse"] ** 2 + 6 * g["rot6d"]["rmse"] ** 2 + g["gripper"]["rmse"] ** 2) / 10
+            assert g["all"]["rmse"] == pytest.approx(np.sqrt(ms), rel=1e-6)
+    few = diagnose.open_loop_error(prep, params, tr, None, num_windows=16, key=jax.random.PRNGKey(1))
+    assert few["train"]["windows"] == 16 and few["val"] is None
+
+    # a policy that always says "max of the range" is worse than the midpoint
+    ones = dataclasses.replace(prep.policy, sample_fn=lambda p, o, k: jnp.ones((o.shape[0], 16, 10)))
+    bad = diagnose.open_loop_error(dataclasses.replace(prep, policy=ones), params, tr, va, num_windows=1000,
+                                   key=jax.random.PRNGKey(1))
+    assert bad["train"]["executed"]["all"]["rmse"] > out["train"]["executed"]["all"]["rmse"]
+
+
+@pytest.mark.mjx
+@pytest.mark.slow
+def test_open_loop_train_error_drops_with_training(cup_demos, tmp_path):
+    """The open-loop error tracks learning: 200 steps of the quickstart's network cut the training error."""
+    # Measured on the 2-core dev machine (train split, executed chunk, all dims): untrained 0.236, after
+    # 100 / 200 / 400 steps 0.108 / 0.079 / 0.044. The (8, 16) network of the other tests with K = 2 did
+    # not get below 0.22 in 600 steps (its loss fell from 8.0 to 7.5), hence the larger network here.
+    env, path, _ = cup_demos
+    cfg = _tiny_cfg(path)
+    cfg = dataclasses.replace(
+        cfg, policy=dataclasses.replace(TINY, num_candidates=4, network=NetworkConfig(down_dims=(32, 64), embed_dim=32,
+                                                                                      n_groups=8)),
+        train=dataclasses.replace(cfg.train, steps=200, batch_size=32, warmup=100))
+    prep = experiment.prepare(cfg, tmp_path)
+    store = data_lib.load_dataset(path, obs_keys=prep.obs_keys)
+    tr, va = data_lib.split_store(store)
+    sampler = lambda d, k: data_lib.sample_batch(d, k, cfg.train.batch_size)  # noqa: E731
+    state = train.fit(prep.policy, cfg.train, prep.dataset, sampler,
+                      train.init_states(prep.policy, cfg.train, jax.random.PRNGKey(0)), progress=False)
+    trained = jax.tree.map(lambda x: x[0], state.params)
+    untrained = prep.policy.init(jax.random.PRNGKey(0))
+    key = jax.random.PRNGKey(1)
+    after = diagnose.open_loop_error(prep, trained, tr, va, num_windows=256, key=key)
+    before = diagnose.open_loop_error(prep, untrained, tr, va, num_windows=256, key=key)
+    assert after["train"]["executed"]["all"]["rmse"] < 0.5 * before["train"]["executed"]["all"]["rmse"]
+    assert after["train"]["executed"]["gripper"]["rmse"] < before["train"]["executed"]["gripper"]["rmse"]
+
+
+# ---------------------------------------------------------------------------------- expert parity
+@pytest.mark.mjx
+@pytest.mark.slow
+def test_expert_parity_of_cup_place(cup_demos):
+    env, _, _ = cup_demos
+    out = diagnose.expert_parity(env, num_episodes=4, seed=0, batch=4)
+    json.dumps(out)
+    ev, gen = out["evaluator"], out["generator"]
+    assert ev["episodes"] == 4 and ev["success_rate"] >= 0.75
+    assert gen["successes"] >= 4 and gen["attempts"] >= 4 and gen["success_rate"] >= 0.75
+    assert ev["success_ci95"] == pytest.approx(list(wilson_interval(ev["successes"], 4)))
+    assert gen["success_ci95"] == pytest.approx(list(wilson_interval(gen["successes"], gen["attempts"])))
+    assert out["agree"]
+    assert ev["mean_length_success"] < env.config.episode_length
+
+
+# ----------------------------------------------------------------------------------------- main
+def test_main_refuses_a_missing_checkpoint(tmp_path):
+    with pytest.raises(SystemExit, match="no checkpoint at"):
+        diagnose.main(["--checkpoint", str(tmp_path / "best.npz")])
+
+
+@pytest.mark.mjx
+@pytest.mark.slow
+def test_main_end_to_end_on_a_hand_made_checkpoint(cup_demos, tmp_path, capsys):
+    env, path, _ = cup_demos
+    run = tmp_path / "run"
+    cfg = _tiny_cfg(None)
+    prep = experiment.prepare(_tiny_cfg(path), run)
+    state = train.init_states(prep.policy, cfg.train, jax.random.PRNGKey(0))
+    ckpt = checkpoint.save(run, 0, {"state": state, "normalizers": prep.normalizers},
+                           config=config_lib.to_dict(cfg), is_best=True)
+    (run / "metrics.jsonl").write_text(json.dumps(_eval_row(0, [0.0], n=2)) + "\n")
+    common = ["--episodes", "2", "--expert-episodes", "4", "--replay-episodes", "2", "--windows", "16",
+              "--sheets", "1"]
+
+    # no demonstrations file anywhere: the data diagnostics say so
+    assert diagnose.main(["--checkpoint", str(run / "best.npz"), "--out", str(tmp_path / "a"), *common]) == 0
+    report = json.loads((tmp_path / "a" / "diagnose.json").read_text())
+    assert report["data"]["demos"] is None and "no demonstrations file" in report["data"]["note"]
+    assert "open_loop_error" not in report and "replay_demos" not in report
+    assert report["evaluation"]["episodes"] == 2
+    assert sum(report["failure_phases"]["counts"].values()) == 2
+    assert report["expert_parity"]["evaluator"]["episodes"] == 4
+    assert report["learning_curves"]["png"]
+    printed = capsys.readouterr().out
+    assert "no demonstrations file available" in printed and "expert parity" in printed
+
+    # with --demos: every diagnostic runs; the default output folder is next to the checkpoint
+    assert diagnose.main(["--checkpoint", str(ckpt), "--demos", str(path), *common]) == 0
+    report = json.loads((run / "diagnose" / "diagnose.json").read_text())
+    assert report["data"]["demos"] == str(path) and report["data_consistency"]["ok"]
+    assert report["replay_demos"]["replay_successes"] == 2
+    assert report["open_loop_error"]["train"]["windows"] == 16
+    with pytest.raises(SystemExit, match="seed-index"):
+        diagnose.main(["--checkpoint", str(ckpt), "--seed-index", "3"])
