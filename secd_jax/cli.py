@@ -44,6 +44,9 @@ def _split_overrides(items: list[str]) -> list[str]:
 
 
 def cmd_train(argv: list[str]) -> int:
+    # Videos of the final policy need an OpenGL backend, chosen when mujoco is first imported (as for
+    # `secd render`); without one the run still finishes and says why the videos were skipped.
+    os.environ.setdefault("MUJOCO_GL", "egl")
     from secd_jax import config as config_lib, experiment
 
     p = argparse.ArgumentParser(prog="secd train", description="Train and evaluate a policy (see secd_jax.experiment).")

@@ -26,7 +26,9 @@ from secd_jax.train import TrainConfig
 class TaskConfig:
     """name: registered env; env: env config overrides as (field, value) pairs; demos: HDF5 path
     (None = generate `num_demos` expert demonstrations into the run directory); obs_keys: obs fields the
-    policy sees (None = every field of the env's observation, in its order).
+    policy sees (None = every field of the env's observation, in its order); demo_noise: the scripted
+    expert's noise scale for generated demonstrations (`envs.experts`: per-episode parameters and step
+    noise; 0 = deterministic).
 
     obs_min_range / action_min_range: the range floor of the min-max normalisers (`normalizer.fit`'s
     min_range, in the data's units: metres, m/s, rotation-matrix entries, gripper closure). A dimension
@@ -40,6 +42,7 @@ class TaskConfig:
     demos: str | None = None
     num_demos: int = 100
     demo_seed: int = 0
+    demo_noise: float = 1.0
     obs_keys: tuple[str, ...] | None = None
     obs_min_range: float = 0.05
     action_min_range: float = 0.05
@@ -49,6 +52,7 @@ class TaskConfig:
             object.__setattr__(self, "env", tuple(sorted(self.env.items())))
         object.__setattr__(self, "env", tuple(tuple(p) for p in self.env))
         V.check_int("task.num_demos", self.num_demos, min_value=1)
+        V.check_float("task.demo_noise", self.demo_noise, low=0.0, high=10.0)
         V.check_float("task.obs_min_range", self.obs_min_range, low=0.0)
         V.check_float("task.action_min_range", self.action_min_range, low=0.0)
         if self.obs_keys is not None:
@@ -103,12 +107,16 @@ def preset(name: str) -> ExperimentConfig:
     # Sized for a 2-core CPU (a few minutes end to end); the task presets below are the paper's sizes.
     small_net = NetworkConfig(down_dims=(32, 64), embed_dim=32, n_groups=8)
     if name == "quickstart":
+        # Cup Place with the cup and coaster start regions narrowed from 12 x 24 cm to 2 x 2 cm: on 2 CPU
+        # cores the full task's spread of start states is not learned in minutes (see the README's
+        # Measured section); the narrowed task still needs the whole grasp-carry-place-release sequence.
         return ExperimentConfig(
-            task=TaskConfig(name="cup_place", num_demos=64),
+            task=TaskConfig(name="cup_place", num_demos=64,
+                            env=(("coaster_region", (0.15, 0.17, -0.01, 0.01)), ("cup_region", (-0.09, -0.07, -0.01, 0.01)))),
             policy=SECDConfig(variant="D", num_candidates=8, network=small_net),
-            train=TrainConfig(steps=1500, batch_size=32, steps_per_iter=100, lr=1e-3, warmup=100),
-            eval=EvalConfig(num_episodes=64),
-            run=RunConfig(out_dir="runs/quickstart", eval_every=5, checkpoint_every=5, videos=2),
+            train=TrainConfig(steps=3000, batch_size=32, steps_per_iter=100, lr=3e-3, warmup=100),
+            eval=EvalConfig(num_episodes=100),
+            run=RunConfig(out_dir="runs/quickstart", eval_every=10, checkpoint_every=10, videos=2),
         )
     if name in ("cup_place", "conveyor_cup"):  # the paper's simulation settings (SECD.md section 8)
         return ExperimentConfig(
@@ -172,11 +180,18 @@ def _coerce(name: str, current: Any, value: Any) -> Any:
     return value
 
 
+_BACKBONE_FIELDS = ("network", "horizon", "n_obs_steps")
+
+
 def replace_path(cfg: Any, path: Sequence[str], value: Any, full: str) -> Any:
     if not dataclasses.is_dataclass(cfg):
         raise ValueError(f"cannot set {full!r}: {'.'.join(path)} is below a plain value")
     head, rest = path[0], path[1:]
     names = [f.name for f in dataclasses.fields(cfg)]
+    if head not in names and head in _BACKBONE_FIELDS and "teacher" in names:
+        # A distilled method (cp, onedp) keeps its backbone in its teacher's config: `policy.network.*`
+        # (and horizon, n_obs_steps) mean the same thing for every method.
+        return dataclasses.replace(cfg, teacher=replace_path(cfg.teacher, path, value, full))
     if head not in names:
         raise ValueError(f"unknown config key {full!r}; {type(cfg).__name__} has: {', '.join(names)}")
     current = getattr(cfg, head)

@@ -50,7 +50,7 @@ def ensure_demos(cfg: config_lib.ExperimentConfig, env, run_dir: pathlib.Path) -
 
     log(f"generating {cfg.task.num_demos} expert demonstrations of {env.name} -> {path}")
     episodes, stats = demos.generate(env, cfg.task.num_demos, batch=min(64, cfg.task.num_demos), seed=cfg.task.demo_seed,
-                                     progress=cfg.run.progress)
+                                     noise=cfg.task.demo_noise, progress=cfg.run.progress)
     demos.write_demos(str(path), episodes, demos.env_args(env))
     log(f"expert success rate {stats['success_rate']:.2f} over {stats['attempts']} attempts ({stats['seconds']:.0f} s)")
     return path
@@ -202,6 +202,12 @@ def load_teacher(cfg: config_lib.ExperimentConfig, obs_spec, action_dim: int):
         raise ValueError(f"{path} is a {tcfg.policy_name!r} run; {cfg.policy_name!r} needs a {needed!r} teacher")
     if tcfg.task.name != cfg.task.name:
         raise ValueError(f"{path} was trained on {tcfg.task.name!r}, not {cfg.task.name!r}")
+    student_view = getattr(cfg.policy, "teacher", None)
+    backbone = lambda c: {k: config_lib.to_dict(getattr(c, k)) for k in ("network", "horizon", "n_obs_steps")}
+    if student_view is not None and backbone(student_view) != backbone(tcfg.policy):
+        diffs = checkpoint.config_differences(backbone(student_view), backbone(tcfg.policy))
+        raise ValueError(f"{path}: the teacher run's policy differs from policy.teacher in {diffs}; "
+                         f"give the student the teacher's settings (e.g. the same --policy.network.* overrides)")
     teacher = registry.make_policy(tcfg.policy_name, tcfg.policy, obs_spec, action_dim)
     state = restore_state(arrays, teacher, tcfg.train, where=str(path))
     log(f"teacher: {tcfg.policy_name} from {path} (step {meta['step']})")

@@ -54,6 +54,11 @@ TINY_RUN = [
 
 
 @pytest.fixture(scope="session")
+def tiny_run_args() -> list[str]:
+    return list(TINY_RUN)
+
+
+@pytest.fixture(scope="session")
 def tiny_cup_place_demos(tmp_path_factory) -> pathlib.Path:
     """Four expert demonstrations of Cup Place in a RoboMimic-layout file (generated once per worker)."""
     import envs

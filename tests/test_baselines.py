@@ -297,3 +297,17 @@ def test_selecting_a_method_applies_its_own_training_defaults():
     cfg = config_lib.apply_overrides(config_lib.preset("cup_place"), ["train.lr=3e-5", "policy_name=onedp"])
     assert cfg.train.lr == 3e-5  # the user's value wins, wherever it stands
     assert config_lib.apply_overrides(config_lib.preset("cup_place"), ["policy_name=dp"]).train == config_lib.preset("cup_place").train
+
+
+def test_backbone_overrides_reach_a_distilled_methods_teacher_config():
+    """`policy.network.*` used to fail for cp / onedp ('unknown config key'): their backbone lives in
+    policy.teacher. The same override now means the same backbone for every method."""
+    from secd_jax import config as config_lib
+
+    for name in ("onedp", "cp"):
+        cfg = config_lib.apply_overrides(config_lib.preset("quickstart"),
+                                         [f"policy_name={name}", "policy.network.down_dims=[8,16]", "policy.n_obs_steps=3"])
+        assert cfg.policy.teacher.network.down_dims == (8, 16) and cfg.policy.network.down_dims == (8, 16)
+        assert cfg.policy.n_obs_steps == 3
+    with pytest.raises(ValueError, match="unknown config key 'policy.t_init2'"):
+        config_lib.apply_overrides(config_lib.preset("quickstart"), ["policy_name=onedp", "policy.t_init2=3"])

@@ -11,7 +11,6 @@ import shutil
 
 import pytest
 
-from conftest import TINY_RUN
 from secd_jax import cli
 
 pytestmark = [pytest.mark.mjx, pytest.mark.slow]
@@ -30,21 +29,23 @@ DISTILLED = {"cp1": ("edm", ["--policy", "cp"]), "onedp-s": ("dp-ddim16", ["--po
 
 
 @pytest.fixture(scope="module")
-def workdir(tmp_path_factory, tiny_cup_place_demos):
+def workdir(tmp_path_factory, tiny_cup_place_demos, tiny_run_args):
     root = tmp_path_factory.mktemp("families")
     demos = root / "demos.hdf5"
     shutil.copyfile(tiny_cup_place_demos, demos)
-    return root, demos
+    return root, demos, tiny_run_args
 
 
-def _train(root, demos, name, extra):
+def _train(workdir, name, extra):
+    root, demos, tiny = workdir
     out = root / name
     if not (out / "results.json").exists():
-        assert cli.main(["train", f"--run.out_dir={out}", f"--task.demos={demos}", *TINY_RUN, *extra]) == 0
+        assert cli.main(["train", f"--run.out_dir={out}", f"--task.demos={demos}", *tiny, *extra]) == 0
     return out
 
 
-def _eval_without_demos(root, demos, run, capsys):
+def _eval_without_demos(workdir, run, capsys):
+    root, demos, _ = workdir
     moved = root / "moved_away.hdf5"
     demos.rename(moved)
     try:
@@ -67,18 +68,25 @@ def _check(run, summary, policy_name):
 
 @pytest.mark.parametrize("name", list(FAMILIES))
 def test_family_trains_evaluates_and_reevaluates_without_its_demos(name, workdir, capsys):
-    root, demos = workdir
-    run = _train(root, demos, name, FAMILIES[name])
-    _check(run, _eval_without_demos(root, demos, run, capsys), name)
+    run = _train(workdir, name, FAMILIES[name])
+    _check(run, _eval_without_demos(workdir, run, capsys), name)
 
 
 @pytest.mark.parametrize("name", list(DISTILLED))
 def test_distilled_family_trains_from_its_teachers_checkpoint(name, workdir, capsys):
-    root, demos = workdir
     teacher, extra = DISTILLED[name]
-    teacher_run = _train(root, demos, teacher, FAMILIES[teacher])
-    run = _train(root, demos, name, [*extra, f"--teacher.checkpoint={teacher_run / 'best.npz'}"])
-    _check(run, _eval_without_demos(root, demos, run, capsys), name)
+    teacher_run = _train(workdir, teacher, FAMILIES[teacher])
+    run = _train(workdir, name, [*extra, f"--teacher.checkpoint={teacher_run / 'best.npz'}"])
+    _check(run, _eval_without_demos(workdir, run, capsys), name)
     if name == "onedp-s":  # the method's own optimiser, not the shared default
         cfg = json.loads((run / "config.json").read_text())
         assert cfg["train"]["lr"] == 2e-5 and cfg["train"]["betas"] == [0.0, 0.999]
+
+
+def test_a_student_whose_teacher_settings_differ_from_the_teacher_run_is_refused(workdir):
+    root, demos, tiny = workdir
+    teacher_run = _train(workdir, "dp-ddim16", FAMILIES["dp-ddim16"])
+    args = ["train", f"--run.out_dir={root / 'mismatch'}", f"--task.demos={demos}", *tiny,
+            "--policy", "onedp", "--policy.network.embed_dim=16", f"--teacher.checkpoint={teacher_run / 'best.npz'}"]
+    with pytest.raises(ValueError, match=r"differs from policy.teacher in \['network.embed_dim'\]"):
+        cli.main(args)

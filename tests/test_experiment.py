@@ -5,13 +5,12 @@ in closed loop and writes the run directory; `secd eval` re-evaluates a checkpoi
 different task is refused without touching anything.
 
 Shrunk for a 2-core CPU: 32 demonstrations, 800 steps of batch 32 at lr 3e-3 with K = 4 candidates,
-32 evaluation episodes, and the cup and coaster start regions narrowed from 12 x 24 cm to 2 x 2 cm (the
-policy has to learn the grasp-carry-place-release sequence, not to generalise over the table from 32
-demonstrations). Measured with these settings on the 2-core dev machine: 7/32 successes at step 800
-(Wilson 95% CI [0.11, 0.39]); with K = 8 6/32 (1/32 at step 400; an earlier build 0, 2, 5 and 8 of 32
-at steps 200-800). The threshold below, >= 3/32, sits under those intervals' lower ends; a broken
-pipeline (no learning, wrong normaliser, misaligned windows) gives 0. Only the final step is evaluated
-and K is 4 to keep the file near 3 minutes on CI.
+32 evaluation episodes, on the quickstart's narrowed task (cup and coaster regions 2 x 2 cm). At this
+size the success count is too noisy for a guard (1/32 and 7/32 were both measured with builds that
+learn), so the test checks what a learning pipeline does and a broken one (no learning, wrong
+normaliser, misaligned windows) does not: the cup is picked up in most episodes and carried towards
+the coaster. Measured on the 2-core dev machine at step 800: 21/32 episodes lifted the cup, the lifted
+cups ended a median 6 cm from the coaster's centre (start: 24 cm); an untrained policy lifts none.
 """
 
 import json
@@ -38,7 +37,29 @@ SHRUNK = [
     "--run.videos=0",
     "--run.progress=false",
 ]
-MIN_SUCCESSES = 3
+MIN_LIFTED = 12  # of 32 (measured 21)
+MAX_CARRY_DISTANCE = 0.15  # m, median final cup-coaster distance of the lifted cups (measured 0.06; start 0.24)
+
+
+def _final_phases(run_dir):
+    """Failure phases (secd_jax.diagnose) of the final checkpoint on the run's own evaluation episodes."""
+    import jax
+
+    from secd_jax import config as config_lib, diagnose, evaluate, experiment
+
+    arrays, meta = checkpoint.load(run_dir / "ckpt_00000800.npz")
+    cfg = config_lib.from_dict(meta["config"])
+    prep = experiment.prepare_eval(cfg, experiment.normalizers_from_checkpoint(arrays, where="test"))
+    params = jax.tree.map(lambda x: x[0], experiment.restore_state(arrays, prep.policy, cfg.train, where="test").ema.params)
+    res = evaluate.make_rollout(prep.env, prep.planner, cfg.eval, record_qpos=True)(params, evaluate.episode_keys(cfg.eval))
+    res = jax.device_get(res)
+    out = diagnose.failure_phases(prep.env, res)
+    q = res["states"][..., : prep.env.mj_model.nq]
+    lifted = q[..., 10].max(axis=1) > 0.07  # cup centre 2 cm above its resting height
+    goal = res["states"][:, 0, -3:-1]  # the coaster's mocap xy
+    dist = np.linalg.norm(q[:, -1, 8:10] - goal, axis=-1)
+    out["lifted_final_distance_median"] = float(np.median(dist[lifted])) if lifted.any() else float("inf")
+    return out
 
 
 @pytest.fixture(scope="module")
@@ -54,7 +75,11 @@ def test_shrunk_quickstart_learns_cup_place(run_dir):
     assert results["task"] == "cup_place" and results["policy"] == "secd-D" and results["steps"] == 800
     assert results["skipped_updates"] == [0]
     assert final["episodes"] == 32
-    assert final["successes"] >= MIN_SUCCESSES, f"{final['successes']}/32 successes after 800 steps: {final}"
+    phases = _final_phases(run_dir)
+    assert phases["counts"]["success"] == final["successes"]
+    lifted = 32 - phases["counts"]["never_grasped"]
+    assert lifted >= MIN_LIFTED, f"{lifted}/32 episodes lifted the cup after 800 steps: {phases['counts']}"
+    assert phases["lifted_final_distance_median"] < MAX_CARRY_DISTANCE, phases
     lo, hi = final["success_ci95"]
     assert lo <= final["success_rate"] <= hi
     assert final["policy_calls_mean"] == pytest.approx(np.ceil(final["mean_length"] / 8), abs=1.0)
