@@ -1,6 +1,6 @@
 """`secd` command line: train, eval, demos, render.
 
-    secd train                                   # the quickstart preset (small CPU job, a few minutes)
+    secd train                                   # the quickstart preset: narrowed Cup Place, ~7 min on 2 CPU cores
     secd train --preset cup_place --policy.variant=B --train.seeds=3 --run.out_dir=runs/b
     secd train --run.out_dir=runs/x --run.resume=true          # continue where it stopped
     secd train --policy dp --run.out_dir=runs/dp                # a baseline, same trainer and evaluator
@@ -43,16 +43,30 @@ def _split_overrides(items: list[str]) -> list[str]:
     return out
 
 
+def _default_gl() -> None:
+    """Headless OpenGL for videos: MUJOCO_GL=egl unless the user chose a backend or no libEGL exists.
+
+    mujoco reads MUJOCO_GL when it is first imported and imports its EGL bindings then, so the choice is
+    made before any env is built; on a machine without libEGL the variable is left alone (`import
+    mujoco` would fail with egl), and runs finish without videos, saying why.
+    """
+    import ctypes.util
+
+    if "MUJOCO_GL" not in os.environ and ctypes.util.find_library("EGL"):
+        os.environ["MUJOCO_GL"] = "egl"
+
+
 def cmd_train(argv: list[str]) -> int:
-    # Videos of the final policy need an OpenGL backend, chosen when mujoco is first imported (as for
-    # `secd render`); without one the run still finishes and says why the videos were skipped.
-    os.environ.setdefault("MUJOCO_GL", "egl")
+    _default_gl()
     from secd_jax import config as config_lib, experiment
 
     p = argparse.ArgumentParser(prog="secd train", description="Train and evaluate a policy (see secd_jax.experiment).")
     p.add_argument("--preset", default="quickstart", help="quickstart (default), cup_place or conveyor_cup")
     args, rest = p.parse_known_args(argv)
     cfg = config_lib.apply_overrides(config_lib.preset(args.preset), _split_overrides(rest))
+    if args.preset == "quickstart":
+        experiment.log("quickstart: Cup Place with the cup and coaster start regions narrowed to 2 x 2 cm, a CPU-sized "
+                       "SECD-D; the full task is --preset cup_place (paper size, for a GPU)")
     results = experiment.run(cfg)
     _print_results(results, pathlib.Path(cfg.run.out_dir))
     return 0
@@ -125,7 +139,7 @@ def main(argv: list[str] | None = None) -> int:
 
         return demos.main(rest)
     if name == "render":
-        os.environ.setdefault("MUJOCO_GL", "egl")
+        _default_gl()
         from envs import render
 
         return render.main(rest)
