@@ -17,7 +17,7 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 import pytest  # noqa: E402
 
-SHARED = pathlib.Path(__file__).resolve().parent.parent.parent / "shared"
+DATA = pathlib.Path(__file__).resolve().parent / "data"  # vendored test data (golden values and their provenance)
 
 
 @pytest.fixture
@@ -28,10 +28,9 @@ def x64():
 
 
 @pytest.fixture(scope="session")
-def shared_dir() -> pathlib.Path:
-    if not SHARED.exists():
-        pytest.fail(f"the shared specifications folder is missing: {SHARED}")
-    return SHARED
+def data_dir() -> pathlib.Path:
+    """tests/data: everything the tests read lives in the repository, so a plain clone passes."""
+    return DATA
 
 
 # Tiny settings for end-to-end CLI runs of every method (plumbing, not learning): a 2-level U-Net of

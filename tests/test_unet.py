@@ -46,17 +46,17 @@ def _inputs(cfg: unet.UNetConfig, b: int = B, t: int = T, seed: int = 1, dtype=n
     return sample, timestep, cond
 
 
-def _golden(shared_dir):
-    d = np.load(shared_dir / "golden" / "dp_unet_small.npz")
-    meta = json.loads((shared_dir / "golden" / "dp_unet_small.json").read_text())
+def _golden(data_dir):
+    d = np.load(data_dir / "golden" / "dp_unet_small.npz")
+    meta = json.loads((data_dir / "golden" / "dp_unet_small.json").read_text())
     return d, meta
 
 
 # ------------------------------------------------------------------------------------------- parity
-def test_golden_parity_float64(x64, shared_dir):
+def test_golden_parity_float64(x64, data_dir):
     """conv_impl 'xla'; 'im2col' is checked in float64 against the PyTorch reference (which matches the
     golden output exactly) in test_random_torch_model_loads_and_matches."""
-    d, meta = _golden(shared_dir)
+    d, meta = _golden(data_dir)
     cfg = unet.UNetConfig(**meta["config"])
     assert unet.param_count(cfg) == meta["n_params"] == 1_037_444
     params = unet.from_torch_state_dict({k[6:]: d[k] for k in d.files if k.startswith("param/")}, cfg)
@@ -67,10 +67,10 @@ def test_golden_parity_float64(x64, shared_dir):
     np.testing.assert_allclose(np.asarray(y), d["output"], rtol=0, atol=1e-9)
 
 
-def test_torch_reference_matches_golden(shared_dir):
-    d, meta = _golden(shared_dir)
+def test_torch_reference_matches_golden(data_dir):
+    d, meta = _golden(data_dir)
     model = torch_unet.from_config(meta["config"]).double()
-    model.load_state_dict(torch_unet.load_npz_state_dict(str(shared_dir / "golden" / "dp_unet_small.npz")))
+    model.load_state_dict(torch_unet.load_npz_state_dict(str(data_dir / "golden" / "dp_unet_small.npz")))
     assert sum(p.numel() for p in model.parameters()) == meta["n_params"]
     with torch.no_grad():
         y = model(torch.from_numpy(d["input/sample"]), torch.from_numpy(d["input/timestep"]),
