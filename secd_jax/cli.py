@@ -94,8 +94,6 @@ def _print_results(results: dict, run_dir: pathlib.Path) -> None:
 
 
 def cmd_eval(argv: list[str]) -> int:
-    import jax
-
     from secd_jax import checkpoint, config as config_lib, evaluate, experiment
 
     p = argparse.ArgumentParser(prog="secd eval", description="Closed-loop evaluation of a checkpoint's EMA policy.")
@@ -114,9 +112,7 @@ def cmd_eval(argv: list[str]) -> int:
     if not 0 <= args.seed_index < cfg.train.seeds:
         raise SystemExit(f"secd eval: --seed-index must lie in [0, {cfg.train.seeds - 1}]")
     # The run's own normalisers travel inside the checkpoint: no demonstrations file is read here.
-    prep = experiment.prepare_eval(cfg, experiment.normalizers_from_checkpoint(arrays, where=str(path)))
-    state = experiment.restore_state(arrays, prep.policy, cfg.train, where=str(path))
-    params = jax.tree.map(lambda x: x[args.seed_index], state.ema.params)
+    prep, params = experiment.trained_policy(cfg, arrays, seed_index=args.seed_index, where=str(path))
     rollout = evaluate.make_rollout(prep.env, prep.planner, cfg.eval)
     summary = experiment.evaluation_summary(prep, rollout(params, evaluate.episode_keys(cfg.eval)))
     summary["checkpoint"] = str(path)

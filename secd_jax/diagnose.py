@@ -884,9 +884,7 @@ def main(argv: list[str] | None = None) -> int:
     out_dir = pathlib.Path(a.out) if a.out else run_dir / "diagnose"
     out_dir.mkdir(parents=True, exist_ok=True)
 
-    prep = experiment.prepare_eval(cfg, experiment.normalizers_from_checkpoint(arrays, where=str(path)))
-    state = experiment.restore_state(arrays, prep.policy, cfg.train, where=str(path))
-    params = jax.tree.map(lambda x: x[a.seed_index], state.ema.params)
+    prep, params = experiment.trained_policy(cfg, arrays, seed_index=a.seed_index, where=str(path))
     env = prep.env
     report: dict[str, Any] = {"checkpoint": str(path), "step": meta["step"], "seed_index": a.seed_index,
                               "task": cfg.task.name, "policy": prep.policy.name}

@@ -168,6 +168,16 @@ def prepare_eval(cfg: config_lib.ExperimentConfig, normalizers: dict) -> Prepare
     return Prepared(env, policy, planner, normalizers, keys, idx, None, {"obs_keys": list(keys)})
 
 
+def trained_policy(cfg: config_lib.ExperimentConfig, arrays, *, seed_index: int = 0, where: str = "checkpoint"):
+    """(Prepared for evaluation, EMA params of seed `seed_index`) of a checkpoint's arrays
+    (`checkpoint.load`), with the run's own normalisers: what `secd eval` and `secd diagnose` evaluate."""
+    if not 0 <= seed_index < cfg.train.seeds:
+        raise ValueError(f"seed index must lie in [0, {cfg.train.seeds - 1}]; got {seed_index}")
+    prep = prepare_eval(cfg, normalizers_from_checkpoint(arrays, where=where))
+    state = restore_state(arrays, prep.policy, cfg.train, where=where)
+    return prep, _seed_params(state, seed_index)
+
+
 def obs_names(env, keys: tuple) -> list[str]:
     """'field[i]' names of the policy's observation dimensions, in order."""
     return [f"{k}[{i}]" for k in keys for i in range(env.obs_slices()[k].stop - env.obs_slices()[k].start)]

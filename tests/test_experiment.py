@@ -49,8 +49,7 @@ def _final_phases(run_dir):
 
     arrays, meta = checkpoint.load(run_dir / "ckpt_00000800.npz")
     cfg = config_lib.from_dict(meta["config"])
-    prep = experiment.prepare_eval(cfg, experiment.normalizers_from_checkpoint(arrays, where="test"))
-    params = jax.tree.map(lambda x: x[0], experiment.restore_state(arrays, prep.policy, cfg.train, where="test").ema.params)
+    prep, params = experiment.trained_policy(cfg, arrays, where="test")
     res = evaluate.make_rollout(prep.env, prep.planner, cfg.eval, record_qpos=True)(params, evaluate.episode_keys(cfg.eval))
     res = jax.device_get(res)
     out = diagnose.failure_phases(prep.env, res)
