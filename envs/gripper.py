@@ -16,12 +16,14 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from envs import assets
 from secd_jax.rotations import matrix_to_rot6d, rot6d_to_matrix
 
 N_ROBOT_Q = 8  # 3 slides + 3 hinges + 2 fingers
 R0 = jnp.diag(jnp.array([1.0, -1.0, -1.0]))
+SETPOINT_OBS_KEY = "tcp_setpoint"  # the observation field holding the stored TCP set-point (both tasks)
 PITCH_ROLL_LIMIT = 1.2  # rad; keeps the ZYX extraction away from its singularity at |pitch| = pi/2
 
 
@@ -88,6 +90,28 @@ def action_to_ctrl(prev_ctrl: jax.Array, setpoint: jax.Array, action: jax.Array,
     sp = jnp.clip(setpoint + scale * a[:3], ws_lo, ws_hi)
     angles = matrix_to_angles(rot6d_to_matrix(a[3:9]), prev_ctrl[3:6])
     return jnp.concatenate([sp, angles, finger_setpoint(a[9])[None]]), sp
+
+
+def setpoint_actions(setpoints, actions, scale: float, ws_lo, ws_hi):
+    """Delta actions [..., 10] and the TCP set-points they were applied to [..., 3] -> the same actions
+    with dpos replaced by the set-point each one commands (metres): exactly the env's own update
+    `clip(setpoint + scale * clip(dpos, -1, 1), ws_lo, ws_hi)`. numpy in, numpy out (jax likewise).
+
+    This is the "setpoint" action representation (`TaskConfig.action_repr`): a chunk of absolute
+    targets carries no error forward from one command to the next, where a chunk of increments adds
+    each command's error to every later set-point of the chunk.
+    """
+    xp = jnp if isinstance(actions, jax.Array) or isinstance(setpoints, jax.Array) else np
+    dpos = xp.clip(actions[..., :3], -1.0, 1.0)
+    target = xp.clip(setpoints + scale * dpos, xp.asarray(ws_lo, dtype=dpos.dtype), xp.asarray(ws_hi, dtype=dpos.dtype))
+    return xp.concatenate([target.astype(actions.dtype), actions[..., 3:]], axis=-1)
+
+
+def delta_action(setpoint: jax.Array, action: jax.Array, scale: float) -> jax.Array:
+    """Inverse of `setpoint_actions` at execution: a "setpoint" action [10] (absolute TCP target, metres)
+    and the current set-point [3] -> the env's delta action [10]. A target further than `scale` per axis
+    saturates to dpos +-1 (the env clips it), so the set-point heads for it at the env's speed limit."""
+    return jnp.concatenate([(action[:3] - setpoint) / scale, action[3:]])
 
 
 def interpolated_ctrl(prev_ctrl: jax.Array, target: jax.Array, i: jax.Array, n: int) -> jax.Array:

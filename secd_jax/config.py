@@ -22,6 +22,9 @@ from secd_jax.policies.secd import SECDConfig
 from secd_jax.train import TrainConfig
 
 
+ACTION_REPRS = ("delta", "setpoint")
+
+
 @dataclasses.dataclass(frozen=True)
 class TaskConfig:
     """name: registered env; env: env config overrides as (field, value) pairs; demos: HDF5 path
@@ -35,6 +38,13 @@ class TaskConfig:
     that barely varies in the demonstrations (the TCP rotation entries, which the experts hold fixed and
     contact jitters by ~1e-3) would otherwise be scaled by ~2000, so that a milliradian of tilt in
     closed loop drives the policy's input far outside its training range; 0 = Diffusion Policy's rule.
+
+    action_repr: what the policy's position commands mean. 'delta' = the env's own action (set-point
+    increments, dpos in [-1, 1]); 'setpoint' = the absolute TCP set-point each command asks for, in
+    metres (`envs.gripper.setpoint_actions`; the evaluator turns each executed one back into the env's
+    increment from the set-point it is applied to, `envs.gripper.delta_action`). Needs an env that
+    observes `tcp_setpoint` (both gripper tasks). Diffusion Policy's position-vs-velocity study found
+    absolute position commands better for chunked policies: errors of a chunk of increments accumulate.
     """
 
     name: str = "cup_place"
@@ -46,6 +56,7 @@ class TaskConfig:
     obs_keys: tuple[str, ...] | None = None
     obs_min_range: float = 0.05
     action_min_range: float = 0.05
+    action_repr: str = "delta"
 
     def __post_init__(self):
         if isinstance(self.env, Mapping):
@@ -55,6 +66,8 @@ class TaskConfig:
         V.check_float("task.demo_noise", self.demo_noise, low=0.0, high=10.0)
         V.check_float("task.obs_min_range", self.obs_min_range, low=0.0)
         V.check_float("task.action_min_range", self.action_min_range, low=0.0)
+        if self.action_repr not in ACTION_REPRS:
+            raise ValueError(f"task.action_repr must be one of {', '.join(ACTION_REPRS)}; got {self.action_repr!r}")
         if self.obs_keys is not None:
             object.__setattr__(self, "obs_keys", tuple(self.obs_keys))
 

@@ -133,13 +133,14 @@ def open_loop_error(prep, params, train_store, val_store, *, num_windows: int = 
     """Open-loop chunk error of `params` on demonstration windows of the training and validation splits.
 
     prep: `secd_jax.experiment.Prepared` (policy + normalisers); train_store / val_store: the
-    `secd_jax.data.split_store` halves of `load_dataset(path, obs_keys=prep.obs_keys)` (val may be None).
+    `secd_jax.data.split_store` halves of `experiment.load_store(cfg, env, path, prep.obs_keys)` (val may be None).
     Windows are the trainer's (DP windows, no temporal offset, the chunk starting at the first
     observation frame): obs [W, n_obs, Do] are normalised with the run's obs normaliser, ONE sample per
     window is unnormalised with the action normaliser and compared with the recorded actions [W, H, Da].
     Up to `num_windows` windows per split (all when there are fewer, else drawn without replacement).
 
-    Reported in action units (dpos in [-1, 1] action units, rot6d entries, gripper closure) for the
+    Reported in the policy's action units (dpos in [-1, 1] action units, or set-point metres with
+    task.action_repr='setpoint'; rot6d entries; gripper closure) for the
     executed part of the chunk (plan indices n_obs-1 .. n_obs-1+n_execute-1, what the evaluator runs)
     and for the whole chunk, overall and per action group. A train error far below the validation error
     means memorising; both high means underfitting (or a data / normaliser bug, see data_consistency).
@@ -187,7 +188,7 @@ def open_loop_error(prep, params, train_store, val_store, *, num_windows: int = 
 # ------------------------------------------------------------------------- state restoration / obs
 # The observation field that holds the position controller's TCP set-point (a controller state, not
 # part of the simulator state rows): taken from the demo file where one is needed.
-SETPOINT_KEY = "tcp_setpoint"
+from envs.gripper import SETPOINT_OBS_KEY as SETPOINT_KEY  # noqa: E402
 
 
 def _obs_args(env) -> tuple[str, ...]:
@@ -916,7 +917,7 @@ def main(argv: list[str] | None = None) -> int:
                                                       episodes=a.replay_episodes)
         report["replay_demos"] = replay_demos(env, demos_path, episodes=a.replay_episodes)
         try:
-            store = data_lib.load_dataset(demos_path, obs_keys=prep.obs_keys)
+            store = experiment.load_store(cfg, env, demos_path, prep.obs_keys)  # actions as the policy learned them
         except ValueError as exc:
             report["open_loop_error"] = {"error": f"the policy's fields cannot be read from {demos_path}: {exc}"}
         else:

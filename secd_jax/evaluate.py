@@ -19,7 +19,9 @@ None for every other family. `policy_planner` wraps a trained policy with its no
 `expert_planner` wraps a closed-loop scripted expert: it has a `step_fn(state, key) -> action` that the
 rollout calls at EVERY control step instead of reading a chunk, so the expert runs through the same
 evaluator (same episodes, lengths, termination and n_execute cadence) as the policies it is compared
-with.
+with. A planner may also carry `to_env_action(state, action) -> env action`, applied to every executed
+command (a policy that plans absolute set-points, `TaskConfig.action_repr='setpoint'`, is turned back
+into the env's increments from the set-point each command is applied to).
 
 Besides success, every rollout records per episode the element-wise min and max of the raw
 observations it saw (`obs_min` / `obs_max` [E, Do]), so callers can compare the closed-loop range of
@@ -114,6 +116,7 @@ def make_rollout(
     """
     horizon, n_obs = planner.horizon, planner.n_obs_steps
     step_fn = getattr(planner, "step_fn", None)
+    to_env_action = getattr(planner, "to_env_action", None)  # (state, action) -> the env's action
     start = n_obs - 1 if step_fn is None else 0
     n_exec, delay = cfg.n_execute, cfg.inference_delay
     if step_fn is None and start + delay + n_exec > horizon:
@@ -143,6 +146,8 @@ def make_rollout(
                 state, hist, steps, lo, hi = c
                 if step_fn is not None:
                     action = step_fn(state, action)
+                if to_env_action is not None:
+                    action = to_env_action(state, action)
                 active = ~state.done & (steps < length)
                 nxt = env.step(state, action)
                 state = jax.tree.map(lambda a, b: jnp.where(active, a, b), nxt, state)

@@ -85,6 +85,28 @@ class Prepared:
     info: dict = dataclasses.field(default_factory=dict)
 
 
+def load_store(cfg: config_lib.ExperimentConfig, env, path, keys: tuple[str, ...]):
+    """The demonstrations as the policy learns them: obs fields `keys`, actions in `task.action_repr`.
+
+    'setpoint' replaces each recorded increment by the set-point it commanded (`envs.gripper.
+    setpoint_actions`, from the recorded `tcp_setpoint` before the step), so the action normaliser,
+    the dataset and every diagnostic see the same targets the evaluator converts back.
+    """
+    if cfg.task.action_repr == "delta":
+        return data_lib.load_dataset(path, obs_keys=keys)
+    from envs import gripper
+
+    sp_key = gripper.SETPOINT_OBS_KEY
+    if sp_key not in env.obs_sizes:
+        raise ValueError(f"task.action_repr='setpoint' needs an env that observes {sp_key!r}; {env.name} observes {list(env.obs_sizes)}")
+    extra = () if sp_key in keys else (sp_key,)
+    store = data_lib.load_dataset(path, obs_keys=tuple(keys) + extra)
+    c = env.config
+    actions = gripper.setpoint_actions(np.asarray(store.obs[sp_key], np.float32), np.asarray(store.actions, np.float32),
+                                       c.action_scale, c.workspace_lo, c.workspace_hi)
+    return dataclasses.replace(store, obs={k: store.obs[k] for k in keys}, obs_keys=tuple(keys), actions=actions)
+
+
 def fit_normalizers(cfg: config_lib.ExperimentConfig, train_store) -> dict:
     """The run's min-max normalisers, fitted on the training split with the task's range floors."""
     return {
@@ -125,6 +147,11 @@ def _build(cfg, env, normalizers: dict, keys: tuple, teacher=None):
         return base(params, history[:, jidx], state, key)
 
     planner.horizon, planner.n_obs_steps = base.horizon, base.n_obs_steps
+    if cfg.task.action_repr == "setpoint":  # each executed target -> the env's increment from its set-point
+        from envs import gripper
+
+        scale = env.config.action_scale
+        planner.to_env_action = lambda state, action: gripper.delta_action(state.info["setpoint"], action, scale)
     return policy, planner, idx
 
 
@@ -137,7 +164,7 @@ def prepare(cfg: config_lib.ExperimentConfig, run_dir: pathlib.Path, normalizers
     env = make_env(cfg)
     path = ensure_demos(cfg, env, run_dir)
     keys = tuple(cfg.task.obs_keys or env.obs_keys)
-    store = data_lib.load_dataset(path, obs_keys=keys)
+    store = load_store(cfg, env, path, keys)
     if store.action_dim != env.action_size:
         raise ValueError(f"{path}: actions are {store.action_dim}-D but {env.name} takes {env.action_size}-D actions")
     train_store, val_store = data_lib.split_store(store)

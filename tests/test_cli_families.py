@@ -90,3 +90,38 @@ def test_a_student_whose_teacher_settings_differ_from_the_teacher_run_is_refused
             "--policy", "onedp", "--policy.network.embed_dim=16", f"--teacher.checkpoint={teacher_run / 'best.npz'}"]
     with pytest.raises(ValueError, match=r"differs from policy.teacher in \['network.embed_dim'\]"):
         cli.main(args)
+
+
+@pytest.mark.parametrize("name,extra", [("secd-D", FAMILIES["secd-D"]), ("dp-ddim16", FAMILIES["dp-ddim16"])])
+def test_setpoint_actions_train_evaluate_and_reevaluate(name, extra, workdir, capsys):
+    run = _train(workdir, f"{name}-setpoint", [*extra, "--task.action_repr=setpoint"])
+    results = _check(run, _eval_without_demos(workdir, run, capsys), name)
+    assert json.loads((run / "config.json").read_text())["task"]["action_repr"] == "setpoint"
+    # the action normaliser was fitted on set-points in metres: its z range lies inside the workspace
+    # (above the table, 0.03 m floor), where dpos increments would span negative values too
+    norm = json.loads((run / "normalizers.json").read_text())["action"]
+    assert 0.03 <= norm["min"][2] < norm["max"][2] <= 0.35, (norm["min"][:3], norm["max"][:3])
+    assert results["final_eval"][0]["episodes"] == 2
+
+
+def test_setpoint_store_holds_the_next_recorded_setpoint(tiny_cup_place_demos):
+    """load_store's 'setpoint' actions are the set-points the env stored after each recorded step, i.e.
+    the demo's own next tcp_setpoint observation, and only the policy's obs fields are kept."""
+    import numpy as np
+
+    from secd_jax import config as config_lib, data as data_lib, experiment
+
+    cfg = config_lib.apply_overrides(config_lib.preset("quickstart"), ["task.action_repr=setpoint"])
+    env = experiment.make_env(cfg)
+    keys = ("tcp_pos", "cup_pos", "goal_pos")
+    store = experiment.load_store(cfg, env, tiny_cup_place_demos, keys)
+    assert store.obs_keys == keys
+    raw = data_lib.load_dataset(tiny_cup_place_demos, obs_keys=("tcp_setpoint",))
+    sp = raw.obs["tcp_setpoint"]
+    start = 0
+    for end in store.episode_ends:
+        np.testing.assert_allclose(store.actions[start:end - 1, :3], sp[start + 1:end], atol=1e-6)
+        np.testing.assert_array_equal(store.actions[start:end, 3:], raw.actions[start:end, 3:])
+        start = end
+    delta = config_lib.apply_overrides(cfg, ["task.action_repr=delta"])
+    np.testing.assert_array_equal(experiment.load_store(delta, env, tiny_cup_place_demos, keys).actions, raw.actions)
