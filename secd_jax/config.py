@@ -56,7 +56,7 @@ class TaskConfig:
     obs_keys: tuple[str, ...] | None = None
     obs_min_range: float = 0.05
     action_min_range: float = 0.05
-    action_repr: str = "delta"
+    action_repr: str = "setpoint"
 
     def __post_init__(self):
         if isinstance(self.env, Mapping):
@@ -127,7 +127,7 @@ def preset(name: str) -> ExperimentConfig:
             task=TaskConfig(name="cup_place", num_demos=64,
                             env=(("coaster_region", (0.15, 0.17, -0.01, 0.01)), ("cup_region", (-0.09, -0.07, -0.01, 0.01)))),
             policy=SECDConfig(variant="D", num_candidates=8, network=small_net),
-            train=TrainConfig(steps=3000, batch_size=32, steps_per_iter=100, lr=3e-3, warmup=100),
+            train=TrainConfig(steps=5000, batch_size=32, steps_per_iter=100, lr=3e-3, warmup=100),
             eval=EvalConfig(num_episodes=100),
             run=RunConfig(out_dir="runs/quickstart", eval_every=10, checkpoint_every=10, videos=2),
         )
