@@ -1,6 +1,6 @@
 """`secd` command line: train, eval, demos, render.
 
-    secd train                                   # the quickstart preset: narrowed Cup Place, ~7 min on 2 CPU cores
+    secd train                                   # the quickstart preset: narrowed Cup Place, ~10 min on 2 CPU cores
     secd train --preset cup_place --policy.variant=B --train.seeds=3 --run.out_dir=runs/b
     secd train --run.out_dir=runs/x --run.resume=true          # continue where it stopped
     secd train --policy dp --run.out_dir=runs/dp                # a baseline, same trainer and evaluator
@@ -64,7 +64,7 @@ def cmd_train(argv: list[str]) -> int:
     p.add_argument("--preset", default="quickstart", help="quickstart (default), cup_place or conveyor_cup")
     args, rest = p.parse_known_args(argv)
     cfg = config_lib.apply_overrides(config_lib.preset(args.preset), _split_overrides(rest))
-    if args.preset == "quickstart":
+    if args.preset == "quickstart" and cfg.task == config_lib.preset("quickstart").task:  # said only when true
         experiment.log("quickstart: Cup Place with the cup and coaster start regions narrowed to 2 x 2 cm, a CPU-sized "
                        "SECD-D; the full task is --preset cup_place (paper size, for a GPU)")
     results = experiment.run(cfg)

@@ -117,7 +117,7 @@ STATE_SECTIONS = ("task", "policy_name", "policy", "teacher_checkpoint", "train"
 
 def preset(name: str) -> ExperimentConfig:
     """Task presets. 'quickstart' is the README's small CPU job; the task names give paper-size runs."""
-    # Sized for a 2-core CPU (about 7 minutes end to end); the task presets below are the paper's sizes.
+    # Sized for a 2-core CPU (about 10 minutes end to end); the task presets below are the paper's sizes.
     small_net = NetworkConfig(down_dims=(32, 64), embed_dim=32, n_groups=8)
     if name == "quickstart":
         # Cup Place with the cup and coaster start regions narrowed from 12 x 24 cm to 2 x 2 cm: on 2 CPU
