@@ -241,7 +241,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--chunk", type=int, default=40, help="control steps per compiled rollout call")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="env config override")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
     a = p.parse_args(argv)
+    if os.path.exists(a.out) and not a.overwrite:
+        raise ValueError(f"{a.out} exists; pass --overwrite to replace it (nothing was written)")
+    if a.episodes < 1:
+        raise ValueError(f"--episodes must be >= 1; got {a.episodes}")
     env = envs.make(a.task, **_parse_overrides(a.set))
     eps, stats = generate(env, a.episodes, batch=a.batch, seed=a.seed, noise=a.noise, chunk=a.chunk,
                           progress=not a.no_progress)

@@ -16,6 +16,8 @@ import json
 import os
 import pathlib
 import shutil
+import sys
+import zipfile
 from typing import Any, Mapping
 
 import jax
@@ -129,17 +131,64 @@ def _prune(run: pathlib.Path, keep_last: int) -> None:
         tmp.unlink(missing_ok=True)  # leftovers of a killed writer
 
 
+def _read_json(path: pathlib.Path) -> Any:
+    try:
+        return json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{path} is not valid JSON (truncated or empty? {exc})") from None
+
+
+def _check_readable(path: pathlib.Path) -> None:
+    """Cheap completeness check (no arrays read): metadata JSON parses, the .npz's zip directory
+    (written last, at the file's end) is intact and lists every leaf the metadata names."""
+    meta_path = path.with_suffix(".json")
+    if not path.exists() or not meta_path.exists():
+        raise ValueError(f"no checkpoint at {path} (needs {path.name} and {meta_path.name})")
+    meta = _read_json(meta_path)
+    try:
+        with zipfile.ZipFile(path) as z:
+            names = {n[:-4] if n.endswith(".npy") else n for n in z.namelist()}
+    except (zipfile.BadZipFile, OSError) as exc:
+        raise ValueError(f"checkpoint {path} is unreadable ({exc})") from None
+    missing = set(meta.get("leaves", [])) - names if isinstance(meta, dict) else {"<metadata>"}
+    if missing:
+        raise ValueError(f"checkpoint {path} lacks {len(missing)} array(s), e.g. {sorted(missing)[:3]}")
+
+
 def latest(run_dir: str | os.PathLike) -> pathlib.Path | None:
-    """The newest complete checkpoint of a run directory, or None."""
+    """The newest readable checkpoint of a run directory, or None when it holds none.
+
+    `last.json` names the newest one. If that checkpoint (or the pointer itself) is missing or
+    unreadable, e.g. a disk filled up or a file was cut short by hand, the newest earlier checkpoint
+    that loads is used instead, with a warning on stderr: resuming loses the steps after it, nothing else.
+    """
     run = pathlib.Path(run_dir)
     pointer = run / "last.json"
-    if not pointer.exists():
+    candidates = sorted(run.glob("ckpt_*.npz"), reverse=True)
+    if not pointer.exists() and not candidates:
         return None
-    name = json.loads(pointer.read_text())["checkpoint"]
-    path = run / f"{name}.npz"
-    if not path.exists():
-        raise ValueError(f"{pointer} points at {path.name}, which is missing: the run directory was edited by hand")
-    return path
+    problem = None
+    try:
+        name = _read_json(pointer)["checkpoint"] if pointer.exists() else None
+    except (ValueError, KeyError, TypeError) as exc:
+        name, problem = None, f"{pointer} is unreadable ({exc})"
+    if name is not None:
+        path = run / f"{name}.npz"
+        try:
+            _check_readable(path)
+            return path
+        except ValueError as exc:
+            problem = str(exc)
+    elif problem is None:
+        problem = f"{pointer} is missing"
+    for path in candidates:
+        try:
+            _check_readable(path)
+        except ValueError:
+            continue
+        print(f"warning: {problem}; using {path.name}, the newest readable checkpoint", file=sys.stderr)
+        return path
+    raise ValueError(f"{run} holds no readable checkpoint ({problem}); start a new run.out_dir")
 
 
 def load(path: str | os.PathLike, template: Any | None = None) -> tuple[Any, dict]:
@@ -148,9 +197,9 @@ def load(path: str | os.PathLike, template: Any | None = None) -> tuple[Any, dic
     meta_path = path.with_suffix(".json")
     if not path.exists() or not meta_path.exists():
         raise ValueError(f"no checkpoint at {path} (needs {path.name} and {meta_path.name})")
-    meta = json.loads(meta_path.read_text())
-    if meta.get("format") != FORMAT:
-        raise ValueError(f"{meta_path} is not a {FORMAT} file (format {meta.get('format')!r})")
+    meta = _read_json(meta_path)
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        raise ValueError(f"{meta_path} is not a {FORMAT} file (format {meta.get('format') if isinstance(meta, dict) else None!r})")
     try:
         with np.load(path) as z:
             arrays = {k: z[k] for k in z.files}

@@ -124,7 +124,23 @@ def cmd_eval(argv: list[str]) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Entry point of `secd`: a bad input or a refused run prints ONE line (`secd <command>: error: ...`)
+    and exits 1; `--debug` anywhere on the command line shows the traceback instead."""
     argv = list(sys.argv[1:] if argv is None else argv)
+    debug = "--debug" in argv
+    argv = [a for a in argv if a != "--debug"]
+    try:
+        return _dispatch(argv)
+    except (ValueError, OSError, KeyError, RuntimeError) as exc:
+        if debug:
+            raise
+        name = argv[0] if argv else "secd"
+        message = str(exc) if not isinstance(exc, KeyError) else f"missing key {exc}"
+        print(f"secd {name}: error: {message} (rerun with --debug for the traceback)", file=sys.stderr)
+        return 1
+
+
+def _dispatch(argv: list[str]) -> int:
     commands = {"train": cmd_train, "eval": cmd_eval, "demos": None, "render": None, "diagnose": None}
     if not argv or argv[0] in ("-h", "--help") or argv[0] not in commands:
         print(__doc__)

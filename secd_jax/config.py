@@ -77,7 +77,10 @@ class RunConfig:
     """out_dir: run directory; eval_every / checkpoint_every / log_every in host iterations
     (each = train.steps_per_iter optimiser steps); keep_last checkpoints; seed: root key;
     videos: episodes rendered at the end (0 = none); resume: continue from out_dir's last checkpoint;
-    tensorboard: also write the metrics as TensorBoard event files under out_dir/tensorboard/seed_<s>."""
+    tensorboard: also write the metrics as TensorBoard event files under out_dir/tensorboard/seed_<s>;
+    overwrite: start a new run in an out_dir that holds files which are not a run's (refused otherwise);
+    max_skipped_fraction: stop with an error once more than this fraction of a seed's updates were
+    skipped as non-finite (a diverged run; its checkpoints stop at the last healthy one)."""
 
     out_dir: str = "runs/quickstart"
     seed: int = 0
@@ -89,8 +92,11 @@ class RunConfig:
     resume: bool = False
     progress: bool = True
     tensorboard: bool = True
+    overwrite: bool = False
+    max_skipped_fraction: float = 0.5
 
     def __post_init__(self):
+        V.check_float("run.max_skipped_fraction", self.max_skipped_fraction, low=0.0, high=1.0)
         for name in ("log_every", "eval_every", "checkpoint_every", "keep_last"):
             V.check_int(f"run.{name}", getattr(self, name), min_value=1)
         V.check_int("run.videos", self.videos, min_value=0)

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import pathlib
 import time
 from typing import Any
@@ -24,6 +25,10 @@ import numpy as np
 
 from secd_jax import checkpoint, config as config_lib, data as data_lib, evaluate, normalizer, tensorboard, train
 from secd_jax.policies import registry
+
+
+class TrainingDiverged(RuntimeError):
+    """Most optimiser updates of a seed were non-finite and skipped (`run.max_skipped_fraction`)."""
 
 
 def log(msg: str) -> None:
@@ -277,9 +282,58 @@ def resume_differences(saved: dict[str, Any], current: dict[str, Any]) -> list[s
                                          {k: current[k] for k in config_lib.STATE_SECTIONS})
 
 
+# What a run writes into its directory: a folder holding only these (a start that died before its
+# first checkpoint, or generated demos) may be reused without run.overwrite.
+RUN_FILES = {"config.json", "normalizers.json", "metrics.jsonl", "demos.hdf5", "tensorboard", "results.json",
+             "videos", "clock.png", "best.npz", "best.json"}
+
+
+def _backbone(cfg: config_lib.ExperimentConfig):
+    """(horizon, n_obs_steps) of the policy config (a distilled method keeps them in its teacher's)."""
+    pol = cfg.policy if hasattr(cfg.policy, "horizon") else cfg.policy.teacher
+    return pol.horizon, pol.n_obs_steps
+
+
+def check_before_writing(cfg: config_lib.ExperimentConfig, run_dir: pathlib.Path) -> None:
+    """Refusals that must come before anything is written: an evaluation that cannot fit the chunk,
+    and a run directory that holds someone else's files."""
+    horizon, n_obs = _backbone(cfg)
+    need = n_obs - 1 + cfg.eval.inference_delay + cfg.eval.n_execute
+    if need > horizon:
+        raise ValueError(f"eval.n_execute {cfg.eval.n_execute} + eval.inference_delay {cfg.eval.inference_delay} from plan "
+                         f"index {n_obs - 1} needs {need} commands but the policy's horizon is {horizon}")
+    if run_dir.is_file():
+        raise ValueError(f"run.out_dir {run_dir} is a file, not a directory")
+    if run_dir.is_dir() and not (run_dir / "last.json").exists() and not cfg.run.overwrite:
+        foreign = sorted(p.name for p in run_dir.iterdir() if p.name not in RUN_FILES and not p.name.startswith("ckpt_"))
+        if foreign:
+            raise ValueError(f"run.out_dir {run_dir} is not empty and holds no run ({', '.join(foreign[:5])}"
+                             f"{' ...' if len(foreign) > 5 else ''}); choose another folder or pass run.overwrite=true")
+
+
+def _trim_metrics(path: pathlib.Path, step: int) -> int:
+    """Drop metrics rows logged after checkpoint `step` (a killed run logged them, the resume redoes them)."""
+    if not path.exists():
+        return 0
+    lines = path.read_text().splitlines()
+    keep = []
+    for line in lines:
+        try:
+            row_step = json.loads(line).get("step", 0)
+        except json.JSONDecodeError:  # a line cut short by the kill
+            continue
+        if row_step <= step:
+            keep.append(line)
+    tmp = path.with_suffix(".jsonl.tmp")
+    tmp.write_text("".join(l + "\n" for l in keep))
+    os.replace(tmp, path)
+    return len(lines) - len(keep)
+
+
 def run(cfg: config_lib.ExperimentConfig) -> dict[str, Any]:
     """Train and evaluate; returns the results dict (also written to run_dir/results.json)."""
     run_dir = pathlib.Path(cfg.run.out_dir)
+    check_before_writing(cfg, run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     cfg_dict = config_lib.to_dict(cfg)
     previous = checkpoint.latest(run_dir)
@@ -313,11 +367,14 @@ def run(cfg: config_lib.ExperimentConfig) -> dict[str, Any]:
     else:
         state = restore_state(previous_arrays, policy, tcfg, where=str(previous))
         history = meta["metrics"].get("eval_history", history)
-        log(f"resumed from {previous.name} at step {meta['step']}")
+        dropped = _trim_metrics(run_dir / "metrics.jsonl", int(meta["step"]))
+        log(f"resumed from {previous.name} at step {meta['step']}"
+            + (f" ({dropped} metrics rows logged after it were dropped)" if dropped else ""))
 
     rollout = evaluate.make_rollout(env, planner, cfg.eval)
     eval_keys = evaluate.episode_keys(cfg.eval)
-    metrics_file = open(run_dir / "metrics.jsonl", "a")
+    # a fresh start never appends to rows of an earlier attempt; a resume appends after the trimmed rows
+    metrics_file = open(run_dir / "metrics.jsonl", "a" if previous is not None else "w")
     boards = [tensorboard.SummaryWriter(run_dir / "tensorboard" / f"seed_{s}") for s in range(tcfg.seeds)] if cfg.run.tensorboard else []
     best = {"value": max([h[-1]["success_rate"] for h in history if h] or [-1.0])}
     n_params = policy.param_count(_seed_params(state, 0))
@@ -331,13 +388,23 @@ def run(cfg: config_lib.ExperimentConfig) -> dict[str, Any]:
     def callback(iteration: int, st: train.TrainState, metrics: dict) -> None:
         step = iteration * tcfg.steps_per_iter
         last = step >= tcfg.steps
+        skipped = np.asarray(jax.device_get(st.skipped))
+        frac = skipped / max(step, 1)
         if iteration % cfg.run.log_every == 0 or last:
             row = {"kind": "train", "step": step, **{k: np.asarray(v).tolist() for k, v in metrics.items()}}
-            row["skipped_updates"] = np.asarray(jax.device_get(st.skipped)).tolist()
+            row["skipped_updates"] = skipped.tolist()
             metrics_file.write(json.dumps(row) + "\n")
             metrics_file.flush()
             for s, board in enumerate(boards):
                 board.scalars(step, {f"train/{k}": np.asarray(v)[s] for k, v in metrics.items() if np.ndim(v) == 1})
+        if np.any(frac > cfg.run.max_skipped_fraction):
+            metrics_file.flush()
+            raise TrainingDiverged(
+                f"training diverged: {skipped.tolist()} of {step} updates per seed were skipped as non-finite "
+                f"(more than run.max_skipped_fraction {cfg.run.max_skipped_fraction:g}); lower train.lr or set "
+                f"train.clip_norm. Checkpoints stop at the last one before this step.")
+        if skipped.any() and (iteration % cfg.run.log_every == 0 or last):
+            log(f"warning: step {step}: {skipped.tolist()} updates per seed skipped as non-finite so far")
         evaluated = False
         if iteration % cfg.run.eval_every == 0 or last:
             results = evaluate_all(st)

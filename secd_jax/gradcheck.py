@@ -12,12 +12,12 @@ Exit status 1 if any error exceeds the tolerance, so it can gate a deployment.
 from __future__ import annotations
 
 import argparse
+import math
 import json
 import sys
 
 import jax
 
-jax.config.update("jax_enable_x64", True)  # a float64 check; this is a command, not a library import
 
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
@@ -85,6 +85,9 @@ def main(argv=None) -> int:
     parser.add_argument("--tol", type=float, default=1e-6, help="fail above this relative error (FD columns)")
     parser.add_argument("--json", metavar="PATH", help="also write the table as JSON")
     args = parser.parse_args(argv)
+    if not (math.isfinite(args.tol) and args.tol > 0):
+        parser.error(f"--tol must be a finite number > 0; got {args.tol}")
+    jax.config.update("jax_enable_x64", True)  # a float64 check: switched on by the command, not at import
     rows = [check_case(h, l, da, eps, seed=args.seed) for h, l, da, eps in DEFAULT_CASES]
     cols = ["clock_eq16_vs_autodiff", "clock_eq16_vs_fd", "decoder_vjp_vs_autodiff", "decoder_vjp_vs_fd"]
     print(f"SECD gradient check (float64, jax {jax.__version__}, {jax.devices()[0].platform}); max relative errors")

@@ -83,13 +83,17 @@ def test_distilled_family_trains_from_its_teachers_checkpoint(name, workdir, cap
         assert cfg["train"]["lr"] == 2e-5 and cfg["train"]["betas"] == [0.0, 0.999]
 
 
-def test_a_student_whose_teacher_settings_differ_from_the_teacher_run_is_refused(workdir):
+def test_a_student_whose_teacher_settings_differ_from_the_teacher_run_is_refused(workdir, capsys):
     root, demos, tiny = workdir
     teacher_run = _train(workdir, "dp-ddim16", FAMILIES["dp-ddim16"])
     args = ["train", f"--run.out_dir={root / 'mismatch'}", f"--task.demos={demos}", *tiny,
             "--policy", "onedp", "--policy.network.embed_dim=16", f"--teacher.checkpoint={teacher_run / 'best.npz'}"]
+    capsys.readouterr()
+    assert cli.main(args) == 1  # one line on stderr, no traceback
+    err = capsys.readouterr().err
+    assert "secd train: error:" in err and "differs from policy.teacher in ['network.embed_dim']" in err
     with pytest.raises(ValueError, match=r"differs from policy.teacher in \['network.embed_dim'\]"):
-        cli.main(args)
+        cli.main([*args, "--debug"])
 
 
 @pytest.mark.parametrize("name,extra", [("secd-D", FAMILIES["secd-D"]), ("dp-ddim16", FAMILIES["dp-ddim16"])])

@@ -112,12 +112,13 @@ def test_secd_eval_reproduces_the_final_evaluation(run_dir, tmp_path):
         cli.main(["eval", "--checkpoint", str(run_dir / "best.npz"), "--train.steps=5"])
 
 
-def test_resume_with_another_task_is_refused_and_nothing_is_written(run_dir):
+def test_resume_with_another_task_is_refused_and_nothing_is_written(run_dir, capsys):
     before = {p.name: os.stat(p).st_mtime_ns for p in run_dir.iterdir() if p.is_file()}
-    with pytest.raises(ValueError, match="config changed"):
-        cli.main(["train", f"--run.out_dir={run_dir}", *SHRUNK, "--task.name=conveyor_cup", "--run.resume=true"])
+    capsys.readouterr()
+    assert cli.main(["train", f"--run.out_dir={run_dir}", *SHRUNK, "--task.name=conveyor_cup", "--run.resume=true"]) == 1
+    assert "config changed" in capsys.readouterr().err
     with pytest.raises(ValueError, match="already holds a run"):
-        cli.main(["train", f"--run.out_dir={run_dir}", *SHRUNK])
+        cli.main(["train", f"--run.out_dir={run_dir}", *SHRUNK, "--debug"])
     after = {p.name: os.stat(p).st_mtime_ns for p in run_dir.iterdir() if p.is_file()}
     assert after == before
 

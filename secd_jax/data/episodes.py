@@ -250,7 +250,11 @@ def from_robomimic_hdf5(
     if max_episodes is not None and (isinstance(max_episodes, bool) or not isinstance(max_episodes, (int, np.integer))
                                      or max_episodes < 1):
         raise ValueError(f"max_episodes must be None or an integer >= 1; got {max_episodes!r}")
-    with h5py.File(path, "r") as f:
+    try:
+        f = h5py.File(path, "r")
+    except OSError as err:  # empty, truncated or not HDF5 at all: h5py's message names no file
+        raise ValueError(f"{path}: not a readable HDF5 file (empty, truncated or another format?): {err}") from None
+    with f:
         _check_complete(f.attrs, "/", path)
         if "data" not in f:
             raise ValueError(f"{path} has no 'data' group (not a RoboMimic-layout file); top-level keys: {sorted(f.keys())}")
@@ -363,10 +367,17 @@ def from_zarr(
         if path.suffix != ".zip":
             raise ValueError(f"{path} is a file but not a .zarr.zip archive; a zarr directory store or a zip store is expected")
         zip_store_cls = getattr(getattr(zarr, "storage", None), "ZipStore", None) or getattr(zarr, "ZipStore")
-        store = zip_store_cls(str(path), mode="r")
-        root = zarr.open_group(store, mode="r")
-    else:
-        root = zarr.open_group(str(path), mode="r")
+    try:
+        if path.is_file():
+            store = zip_store_cls(str(path), mode="r")
+            root = zarr.open_group(store, mode="r")
+        else:
+            root = zarr.open_group(str(path), mode="r")
+    except Exception as err:  # zarr's GroupNotFoundError / BadZipFile name neither the problem nor always the path
+        if store is not None:
+            store.close()
+        raise ValueError(f"{path}: not a readable zarr replay buffer (empty folder or corrupt store?): "
+                         f"{type(err).__name__}: {err}") from None
     try:
         groups = set(root.group_keys())
         for g in ("data", "meta"):
