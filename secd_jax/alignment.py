@@ -45,7 +45,7 @@ def progress_targets(actions: jax.Array, eps: float, eta: float) -> jax.Array:
     total = jnp.sum(mass, axis=-1, keepdims=True)
     # A constant chunk with eta = 0 has zero total motion: fall back to the uniform share 1/(H-1).
     share = jnp.where(total > 0, mass / jnp.where(total > 0, total, 1.0), 1.0 / (horizon - 1))
-    w_star = eps + (1.0 - (horizon - 1) * eps) * share
+    w_star = eps + clock_lib.alpha(horizon, eps) * share
     return clock_lib.nodes_from_increments(w_star)
 
 

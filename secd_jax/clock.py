@@ -28,18 +28,25 @@ def validate_clock_args(logits, eps: float) -> tuple[int, float]:
     return horizon, eps
 
 
-def _alpha(horizon: int, eps: float) -> float:
+def alpha(horizon: int, eps: float) -> float:
+    """alpha = 1 - (H-1) eps: the mass the softmax shares out above the floor eps (Eq. 3)."""
     return 1.0 - (horizon - 1) * eps
 
 
 def clock_increments(logits: jax.Array, eps: float) -> jax.Array:
     """Increments w `[..., H-1]` from logits `[..., H-1]` (Eq. 3); every w_h >= eps, sum = 1."""
-    horizon, eps = validate_clock_args(logits, eps)
-    return _increments(logits, eps, horizon)
+    validate_clock_args(logits, eps)
+    return increments_unchecked(logits, eps)
 
 
-def _increments(logits, eps, horizon):
-    return eps + _alpha(horizon, eps) * jax.nn.softmax(logits, axis=-1)
+def increments_unchecked(logits: jax.Array, eps: float) -> jax.Array:
+    """Eq. 3 without argument checks (inside jit): w = eps + (1 - (H-1) eps) softmax(v), `[..., H-1]`.
+
+    The ONE place the clock map is written: training (policies/secd.py), the decoder's forward and
+    reference, and `secd-gradcheck` all call it, so the gradient check tests what training runs.
+    """
+    horizon = logits.shape[-1] + 1
+    return eps + alpha(horizon, eps) * jax.nn.softmax(logits, axis=-1)
 
 
 def nodes_from_increments(w: jax.Array) -> jax.Array:
@@ -57,7 +64,7 @@ def nodes_from_increments(w: jax.Array) -> jax.Array:
 def clock_nodes(logits: jax.Array, eps: float) -> jax.Array:
     """Clock nodes phi `[..., H]` from logits `[..., H-1]` (Eq. 4)."""
     horizon, eps = validate_clock_args(logits, eps)
-    return nodes_from_increments(_increments(logits, eps, horizon))
+    return nodes_from_increments(increments_unchecked(logits, eps))
 
 
 def uniform_nodes(horizon: int, dtype=jnp.float32) -> jax.Array:
@@ -80,4 +87,4 @@ def clock_jacobian(logits: jax.Array, eps: float) -> jax.Array:
     h = jnp.arange(horizon)[:, None]
     j = jnp.arange(horizon - 1)[None, :]
     indicator = (j < h).astype(pi.dtype)  # [H, H-1]
-    return _alpha(horizon, eps) * pi[..., None, :] * (indicator - prefix[..., :, None])
+    return alpha(horizon, eps) * pi[..., None, :] * (indicator - prefix[..., :, None])

@@ -45,9 +45,8 @@ def _decode(coeffs, logits, eps):
 
 
 def _decode_fwd(coeffs, logits, eps):
-    horizon = logits.shape[-1] + 1
-    pi = jax.nn.softmax(logits, axis=-1)
-    phi = clock_lib.nodes_from_increments(eps + (1.0 - (horizon - 1) * eps) * pi)
+    pi = jax.nn.softmax(logits, axis=-1)  # kept for the backward pass (Eq. 16)
+    phi = clock_lib.nodes_from_increments(clock_lib.increments_unchecked(logits, eps))
     actions = curve_lib.evaluate_unchecked(coeffs, phi)
     return actions, (coeffs, pi, phi)
 
@@ -56,7 +55,7 @@ def _decode_bwd(eps, residuals, g):
     coeffs, pi, phi = residuals
     num_knots = coeffs.shape[-2]
     horizon = phi.shape[-1]
-    alpha = 1.0 - (horizon - 1) * eps
+    alpha = clock_lib.alpha(horizon, eps)
     coeffs_b, phi_b = curve_lib._broadcast(coeffs, phi)
     g = g.astype(coeffs.dtype)
 
@@ -92,7 +91,7 @@ _decode.defvjp(_decode_fwd, _decode_bwd)
 def decode_reference(coeffs: jax.Array, logits: jax.Array, eps: float) -> jax.Array:
     """The same map as `decode` with plain autodiff (no custom VJP): the tests' reference."""
     horizon, eps = _check(coeffs, logits, eps)
-    phi = clock_lib.nodes_from_increments(eps + (1.0 - (horizon - 1) * eps) * jax.nn.softmax(logits, -1))
+    phi = clock_lib.nodes_from_increments(clock_lib.increments_unchecked(logits, eps))
     return curve_lib.evaluate_unchecked(jnp.asarray(coeffs), phi)
 
 

@@ -33,8 +33,8 @@ def _rel(a, b):
 
 
 def _plain_nodes(v, eps):
-    h = v.shape[-1] + 1
-    w = eps + (1 - (h - 1) * eps) * jax.nn.softmax(v)
+    """phi by plain autodiff-able sums of training's own increments (no custom VJP, no Eq. 16)."""
+    w = clock.increments_unchecked(v, eps)
     return jnp.concatenate([jnp.zeros(1, v.dtype), jnp.cumsum(w)])
 
 

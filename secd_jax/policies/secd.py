@@ -158,9 +158,7 @@ def make(cfg: SECDConfig, obs_spec: Any, action_dim: int) -> Policy:
         if cfg.learned_clock:
             logits = resample_time(layers.linear(params["heads"]["clock"], feats), h - 1)[..., 0]  # [BK, H-1]
             out["logits"] = logits.reshape(b, k, h - 1)
-            out["phi"] = clock_lib.nodes_from_increments(
-                cfg.eps + (1.0 - (h - 1) * cfg.eps) * jax.nn.softmax(out["logits"], axis=-1)
-            )
+            out["phi"] = clock_lib.nodes_from_increments(clock_lib.increments_unchecked(out["logits"], cfg.eps))
             out["actions"] = decoder.decode(out["coeffs"], out["logits"], cfg.eps)
         else:
             out["phi"] = jnp.broadcast_to(clock_lib.uniform_nodes(h), (b, k, h))
