@@ -347,8 +347,9 @@ def test_open_loop_error_is_in_action_units(cup_demos, tmp_path):
     range: the gripper closure (recorded 0 or 1) is then off by exactly 0.5 everywhere and the rot6d
     entries (recorded constant) by 0. Without unnormalising, the gripper error would not be 0.5."""
     env, path, _ = cup_demos
-    prep = experiment.prepare(_tiny_cfg(path), tmp_path)
-    store = data_lib.load_dataset(path, obs_keys=prep.obs_keys)
+    cfg = _tiny_cfg(path)
+    prep = experiment.prepare(cfg, tmp_path)
+    store = experiment.load_store(cfg, prep.env, path, prep.obs_keys)  # the actions the policy learned
     tr, va = data_lib.split_store(store)
     params = prep.policy.init(jax.random.PRNGKey(0))
     out = diagnose.open_loop_error(prep, params, tr, va, num_windows=1000, key=jax.random.PRNGKey(1))
@@ -380,9 +381,8 @@ def test_open_loop_error_is_in_action_units(cup_demos, tmp_path):
 @pytest.mark.slow
 def test_open_loop_train_error_drops_with_training(cup_demos, tmp_path):
     """The open-loop error tracks learning: 200 steps of the quickstart's network cut the training error."""
-    # Measured on the 2-core dev machine (train split, executed chunk, all dims): untrained 0.236, after
-    # 100 / 200 / 400 steps 0.108 / 0.079 / 0.044. The (8, 16) network of the other tests with K = 2 did
-    # not get below 0.22 in 600 steps (its loss fell from 8.0 to 7.5), hence the larger network here.
+    # The (8, 16) network of the other tests with K = 2 barely lowers this error in hundreds of steps,
+    # hence the quickstart's larger network here.
     env, path, _ = cup_demos
     cfg = _tiny_cfg(path)
     cfg = dataclasses.replace(
@@ -390,7 +390,9 @@ def test_open_loop_train_error_drops_with_training(cup_demos, tmp_path):
                                                                                       n_groups=8)),
         train=dataclasses.replace(cfg.train, steps=200, batch_size=32, warmup=100))
     prep = experiment.prepare(cfg, tmp_path)
-    store = data_lib.load_dataset(path, obs_keys=prep.obs_keys)
+    # the actions in the representation the policy learned (set-points by default): a raw load of the
+    # file's increments compared them with set-point predictions and this test failed
+    store = experiment.load_store(cfg, prep.env, path, prep.obs_keys)
     tr, va = data_lib.split_store(store)
     sampler = lambda d, k: data_lib.sample_batch(d, k, cfg.train.batch_size)  # noqa: E731
     state = train.fit(prep.policy, cfg.train, prep.dataset, sampler,
