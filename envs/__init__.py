@@ -14,7 +14,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 
-from envs.base import (ACTION_SIZE, Env, State, auto_reset_step, batch_reset, batch_step, jit_reset, jit_step,
+from envs.base import (ACTION_SIZE, Env, State, batch_reset, jit_reset, jit_step,
                         rollout_fn)
 
 _REGISTRY = {
@@ -69,9 +69,7 @@ __all__ = [
     "ACTION_SIZE",
     "Env",
     "State",
-    "auto_reset_step",
     "batch_reset",
-    "batch_step",
     "jit_reset",
     "jit_step",
     "default_config",

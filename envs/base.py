@@ -2,14 +2,14 @@
 
 Semantics every env follows (the closed-loop evaluator and the demo writer rely on them):
 - `reset(key) -> State` and `step(State, action[10]) -> State` are pure and jittable; batch them with
-  `jax.vmap` (see `batch_reset` / `batch_step`) and roll out with `lax.scan` (see `rollout_fn`).
+  `jax.vmap` (see `batch_reset`) and roll out with `lax.scan` (see `rollout_fn`).
 - `State.obs` is the flat float32 policy vector [D]; `env.obs_keys` / `env.obs_sizes` name its
   consecutive slices and `env.split_obs(obs)` returns them as a dict (the HDF5 `obs/<key>` datasets).
 - `State.info["success"]` (bool) is latched: once the task is solved it stays True for the episode.
   `State.reward` is 1.0 on every step where `success` holds, else 0.0 (RoboMimic's sparse reward).
 - `State.done` = success | time limit (`info["step"] >= config.episode_length`, control steps) | a
   NaN in qpos/qvel (so one exploding world never poisons a batch). `info["truncated"]` marks the time
-  limit. `step` keeps simulating after `done`; wrap it with `auto_reset_step` to start a new episode.
+  limit. `step` keeps simulating after `done` (the evaluator freezes a finished episode's state).
 - `State.metrics` is a dict of float32 scalars (per env) for logging.
 - Observations and task predicates are computed from qpos/qvel only, so `reset` does not need an
   `mjx.forward` (one physics compile fewer); `State.data`'s derived fields (xpos, contacts, ...) are
@@ -142,23 +142,6 @@ def nan_guard(qpos: jax.Array, qvel: jax.Array) -> jax.Array:
     return ~(jnp.all(jnp.isfinite(qpos)) & jnp.all(jnp.isfinite(qvel)))
 
 
-def auto_reset_step(env: Env, state: State, action: jax.Array, key: jax.Array) -> State:
-    """step; where the new state is done, swap in `env.reset(key)` tree-wise.
-
-    The returned `done`, `reward` and `metrics` are those of the step that just happened (so a caller
-    sees the episode end), while `data`, `obs` and `info` already belong to the fresh episode.
-    Under vmap both branches are computed (a select, not a branch), which costs one reset per step.
-    """
-    new = env.step(state, action)
-    fresh = env.reset(key)
-    pick = lambda a, b: jnp.where(new.done, a, b)  # noqa: E731
-    return new.replace(
-        data=jax.tree.map(pick, fresh.data, new.data),
-        obs=pick(fresh.obs, new.obs),
-        info=jax.tree.map(pick, fresh.info, new.info),
-    )
-
-
 def batch_reset(env: Env, keys: jax.Array) -> State:
     """keys [B, 2] -> State with batch axis B (jitted: its outputs are committed device arrays, as a
     compiled rollout's outputs are, so feeding either to the rollout hits the same compiled program)."""
@@ -168,11 +151,6 @@ def batch_reset(env: Env, keys: jax.Array) -> State:
 @functools.lru_cache(maxsize=None)
 def _jit_batch_reset(env: Env) -> Callable:
     return jax.jit(jax.vmap(env.reset))
-
-
-def batch_step(env: Env, states: State, actions: jax.Array) -> State:
-    """States [B], actions [B, 10] -> States [B]."""
-    return jax.vmap(env.step)(states, actions)
 
 
 def transition_record(env: Env, state: State, action: jax.Array) -> dict:

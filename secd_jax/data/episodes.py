@@ -24,8 +24,9 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-# Attributes a writer may set to False while a file is being written (envs/demos.py sets
-# `secd_complete`); a file that still says False was never finished and must not be trained on.
+# Attributes a writer may set to False while a file is being written (envs/demos.py sets `complete`
+# on every demo group, False until its last write); a file that still says False was never finished
+# and must not be trained on.
 _COMPLETION_ATTRS = ("secd_complete", "complete", "completed")
 
 _DEMO_RE = re.compile(r"^demo_(\d+)$")

@@ -255,7 +255,7 @@ def make(cfg: ConsistencyConfig, obs_spec: Any, action_dim: int, *, teacher_para
     bins = jnp.asarray(karras_sigmas(tcfg), jnp.float32)
     n_bins = tcfg.num_bins
     c = 0.00054 * float(np.sqrt(h * da)) if cfg.huber_c is None else cfg.huber_c
-    smax, smin = tcfg.sigma_max, tcfg.sigma_min
+    smax = tcfg.sigma_max  # the chain ends at the last Karras bin, which is sigma_min
 
     def init_fn(key):
         k_t, k_e = jax.random.split(key)
@@ -303,7 +303,6 @@ def make(cfg: ConsistencyConfig, obs_spec: Any, action_dim: int, *, teacher_para
 
         return jax.lax.fori_loop(0, k, body, x)
 
-    del smin  # the chain ends at the last Karras bin, which is sigma_min
     return Policy(
         name=f"cp{k}",
         cfg=cfg,
