@@ -36,7 +36,7 @@ from typing import Any, Iterator
 import h5py
 import numpy as np
 
-from secd_jax import _validate as V
+from secd_jax import _io, _validate as V
 
 
 class IncompleteDemoFileError(ValueError):
@@ -64,7 +64,7 @@ def write_demos(path: str, episodes: list[dict], meta: dict) -> None:
     """Write episodes atomically. episodes[i]: obs {key: [T, size]}, actions [T, 10], states [T, S],
     rewards [T], dones [T]."""
     path = os.fspath(path)
-    tmp = f"{path}.tmp-{os.getpid()}"
+    tmp = os.fspath(_io.temp_path(path))
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     try:
         with h5py.File(tmp, "w") as f:
@@ -86,7 +86,7 @@ def write_demos(path: str, episodes: list[dict], meta: dict) -> None:
             grp.attrs["total"] = total
             f.flush()
             grp.attrs["complete"] = True  # last: a crash before this line leaves complete=False
-        os.replace(tmp, path)
+        _io.commit(tmp, path)  # fsync'ed, then renamed: a crash leaves the old file or the whole new one
     finally:
         if os.path.exists(tmp):
             os.remove(tmp)

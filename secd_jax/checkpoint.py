@@ -23,6 +23,8 @@ from typing import Any, Mapping
 import jax
 import numpy as np
 
+from secd_jax import _io
+
 FORMAT = "secd-jax-checkpoint-v1"
 
 
@@ -69,17 +71,7 @@ def unflatten(template: Any, arrays: Mapping[str, np.ndarray], *, where: str = "
 
 
 def _atomic_write_bytes(path: pathlib.Path, write) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "wb") as fh:
-        write(fh)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
-    dir_fd = os.open(path.parent, os.O_RDONLY)
-    try:
-        os.fsync(dir_fd)
-    finally:
-        os.close(dir_fd)
+    _io.atomic_write_bytes(path, write)
 
 
 def _atomic_json(path: pathlib.Path, obj: Any) -> None:
@@ -113,8 +105,9 @@ def save(
     _atomic_json(run / f"{name}.json", meta)
     _atomic_write_bytes(run / f"{name}.npz", lambda fh: np.savez(fh, **arrays))
     if is_best:
-        shutil.copyfile(run / f"{name}.npz", run / ".best.npz.tmp")
-        os.replace(run / ".best.npz.tmp", run / "best.npz")
+        tmp = _io.temp_path(run / "best.npz")
+        shutil.copyfile(run / f"{name}.npz", tmp)
+        _io.commit(tmp, run / "best.npz")
         _atomic_json(run / "best.json", dict(meta, source=name))
     # The pointer moves last: until here the previous checkpoint stays the one `latest` returns.
     _atomic_json(run / "last.json", {"checkpoint": name, "step": int(step)})

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import pathlib
 import time
 from typing import Any
@@ -23,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from secd_jax import checkpoint, config as config_lib, data as data_lib, evaluate, normalizer, tensorboard, train
+from secd_jax import _io, checkpoint, config as config_lib, data as data_lib, evaluate, normalizer, tensorboard, train
 from secd_jax.policies import registry
 
 
@@ -324,9 +323,7 @@ def _trim_metrics(path: pathlib.Path, step: int) -> int:
             continue
         if row_step <= step:
             keep.append(line)
-    tmp = path.with_suffix(".jsonl.tmp")
-    tmp.write_text("".join(l + "\n" for l in keep))
-    os.replace(tmp, path)
+    _io.atomic_write_text(path, "".join(line + "\n" for line in keep))
     return len(lines) - len(keep)
 
 
@@ -353,7 +350,7 @@ def run(cfg: config_lib.ExperimentConfig) -> dict[str, Any]:
     env, policy, planner, info = prep.env, prep.policy, prep.planner, prep.info
     obs_norm, action_norm = prep.normalizers["obs"], prep.normalizers["action"]
     dataset = prep.dataset
-    (run_dir / "config.json").write_text(json.dumps(cfg_dict, indent=1) + "\n")
+    _io.atomic_write_text(run_dir / "config.json", json.dumps(cfg_dict, indent=1) + "\n")
     normalizer.save(run_dir / "normalizers.json", {"obs": obs_norm, "action": action_norm})
     log(f"{policy.name}: {info['train_episodes']} train / {info['val_episodes']} val episodes, "
         f"{info['frames']} frames; {cfg.train.seeds} seed(s), {cfg.train.steps} steps of batch {cfg.train.batch_size}"
@@ -459,7 +456,7 @@ def run(cfg: config_lib.ExperimentConfig) -> dict[str, Any]:
     }
     if cfg.run.videos:
         results["media"] = media(cfg, env, planner, _seed_params(state, 0), run_dir)
-    (run_dir / "results.json").write_text(json.dumps(results, indent=1, default=float) + "\n")
+    _io.atomic_write_text(run_dir / "results.json", json.dumps(results, indent=1, default=float) + "\n")
     return results
 
 

@@ -27,9 +27,9 @@ import numpy as np
 from secd_jax import _validate as V
 from secd_jax import curve
 from secd_jax.nn import encoders, layers, unet
+from secd_jax.nn.unet import COMPUTE_DTYPES  # one list of the dtypes the U-Net computes in
 
 ObsSpec = Mapping[str, tuple[int, ...]]
-COMPUTE_DTYPES = (None, "float32", "bfloat16", "float64")
 
 
 def normalize_obs_spec(obs_spec: Any) -> tuple[tuple[str, tuple[int, ...]], ...]:
