@@ -26,7 +26,6 @@ and are accepted after a structural check).
 from __future__ import annotations
 
 import argparse
-import ast
 import dataclasses
 import json
 import os
@@ -216,16 +215,10 @@ def generate(env, episodes: int, *, batch: int = 256, seed: int = 0, noise: floa
 
 
 def _parse_overrides(items: list[str]) -> dict[str, Any]:
-    out = {}
-    for item in items or []:
-        if "=" not in item:
-            raise ValueError(f"--set expects key=value; got {item!r}")
-        k, v = item.split("=", 1)
-        try:
-            out[k.strip()] = ast.literal_eval(v)
-        except (ValueError, SyntaxError):
-            out[k.strip()] = v
-    return out
+    """`--set field=value` items -> env config overrides, through the config module's one parser."""
+    from secd_jax.config import parse_override
+
+    return dict(parse_override(item, "--set") for item in items or [])
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -160,6 +160,15 @@ def to_dict(cfg: Any) -> Any:
     return cfg
 
 
+def parse_override(item: str, flag: str = "override") -> tuple[str, Any]:
+    """'a.b=value' -> ('a.b', parsed value): the ONE parser of `key=value` settings (the CLI's config
+    overrides and `secd demos --set`). Values: Python/JSON literals, true/false/null, else the string."""
+    if "=" not in item:
+        raise ValueError(f"{flag} {item!r} must look like key=value")
+    key, text = item.split("=", 1)
+    return key.strip().lstrip("-"), _parse_value(text)
+
+
 def _parse_value(text: str) -> Any:
     lowered = text.strip()
     for literal in (lowered, lowered.replace("true", "True").replace("false", "False").replace("null", "None")):
@@ -223,10 +232,8 @@ def apply_overrides(cfg: ExperimentConfig, overrides: Sequence[str]) -> Experime
     method's own training defaults (`registry.train_defaults`); the other overrides then apply on top."""
     items = []
     for item in overrides:
-        if "=" not in item:
-            raise ValueError(f"override {item!r} must look like section.field=value")
-        key, text = item.split("=", 1)
-        items.append((key.strip().lstrip("-"), text))
+        key, _ = parse_override(item, "override")
+        items.append((key, item.split("=", 1)[1]))
     for key, text in items:
         if key == "policy_name":
             from secd_jax.policies import registry
