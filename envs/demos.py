@@ -142,12 +142,13 @@ def read_demos(path: str, obs_keys: tuple[str, ...] | None = None) -> dict:
 
 
 # -------------------------------------------------------------------------------------- generation
-def _episodes_from_batch(env, traj: dict, keep_failures: bool = False) -> Iterator[dict]:
-    """traj arrays [B, T, ...] (numpy) -> successful episodes trimmed after their first success."""
+def _episodes_from_batch(env, traj: dict, keep_failures: bool = False, post_success_steps: int = 0) -> Iterator[dict]:
+    """traj arrays [B, T, ...] (numpy) -> successful episodes trimmed `post_success_steps` control steps
+    after their first success (0: at it; the expert goes on: fingers open, then it rises and hovers)."""
     succ = traj["success"]
     for b in range(succ.shape[0]):
         if succ[b].any():
-            T = int(np.argmax(succ[b])) + 1
+            T = min(int(np.argmax(succ[b])) + 1 + post_success_steps, succ.shape[1])
         elif keep_failures:
             T = succ.shape[1]
         else:
@@ -165,8 +166,11 @@ def _episodes_from_batch(env, traj: dict, keep_failures: bool = False) -> Iterat
 
 
 def generate(env, episodes: int, *, batch: int = 256, seed: int = 0, noise: float = 1.0, chunk: int = 40,
-             max_batches: int | None = None, progress: bool = True) -> tuple[list[dict], dict]:
+             max_batches: int | None = None, progress: bool = True, post_success_steps: int = 0) -> tuple[list[dict], dict]:
     """Roll out the expert in batches until `episodes` successful episodes are collected.
+
+    post_success_steps: control steps kept after the first success (the expert's release and retreat),
+    so that the demonstrations show what follows a placement, not only the step that completes it.
 
     Returns (episodes, stats) with stats = attempts, successes, success_rate, seconds.
     """
@@ -181,6 +185,7 @@ def generate(env, episodes: int, *, batch: int = 256, seed: int = 0, noise: floa
     V.check_int("batch", batch, min_value=1)
     V.check_int("chunk", chunk, min_value=1)
     V.check_float("noise", noise, low=0.0, high=10.0)
+    V.check_int("post_success_steps", post_success_steps, min_value=0)
     horizon = env.config.episode_length
     n_chunks = -(-horizon // chunk)
     max_batches = max_batches or 4 * (-(-episodes // batch)) + 2
@@ -203,7 +208,7 @@ def generate(env, episodes: int, *, batch: int = 256, seed: int = 0, noise: floa
         traj = {k: np.concatenate([p[k] for p in parts], 1)[:, :horizon] for k in parts[0]}
         attempts += batch
         succ_total += int(traj["success"].any(1).sum())
-        new = list(_episodes_from_batch(env, traj))[: episodes - len(out)]
+        new = list(_episodes_from_batch(env, traj, post_success_steps=post_success_steps))[: episodes - len(out)]
         out.extend(new)
         bar.update(len(new))
         if len(out) >= episodes:

@@ -39,6 +39,9 @@ class TaskConfig:
     contact jitters by ~1e-3) would otherwise be scaled by ~2000, so that a milliradian of tilt in
     closed loop drives the policy's input far outside its training range; 0 = Diffusion Policy's rule.
 
+    demo_post_success: control steps each generated demonstration keeps after its first success (the
+    expert releasing the cup and retreating); 0 ends it at the success.
+
     action_repr: what the policy's position commands mean. 'delta' = the env's own action (set-point
     increments, dpos in [-1, 1]); 'setpoint' = the absolute TCP set-point each command asks for, in
     metres (`envs.gripper.setpoint_actions`; the evaluator turns each executed one back into the env's
@@ -57,6 +60,7 @@ class TaskConfig:
     obs_min_range: float = 0.05
     action_min_range: float = 0.05
     action_repr: str = "setpoint"
+    demo_post_success: int = 0
 
     def __post_init__(self):
         if isinstance(self.env, Mapping):
@@ -66,6 +70,7 @@ class TaskConfig:
         V.check_float("task.demo_noise", self.demo_noise, low=0.0, high=10.0)
         V.check_float("task.obs_min_range", self.obs_min_range, low=0.0)
         V.check_float("task.action_min_range", self.action_min_range, low=0.0)
+        V.check_int("task.demo_post_success", self.demo_post_success, min_value=0)
         if self.action_repr not in ACTION_REPRS:
             raise ValueError(f"task.action_repr must be one of {', '.join(ACTION_REPRS)}; got {self.action_repr!r}")
         if self.obs_keys is not None:
@@ -264,8 +269,14 @@ def _config_classes() -> dict[str, type]:
     return classes
 
 
+# Settings whose default changed after runs had been saved without them: a saved config that lacks one
+# was trained with the value here, not with today's default. (A setting added with the behaviour older
+# runs already had needs no entry: its default is that behaviour.)
+SAVED_BEFORE_FIELD = {("TaskConfig", "action_repr"): "delta"}
+
+
 def from_dict(d: Any) -> Any:
-    """Inverse of `to_dict` (lists become tuples inside dataclasses)."""
+    """Inverse of `to_dict` (lists become tuples inside dataclasses); see SAVED_BEFORE_FIELD."""
     if isinstance(d, Mapping) and "__class__" in d:
         classes = _config_classes()
         name = d["__class__"]
@@ -274,6 +285,9 @@ def from_dict(d: Any) -> Any:
         cls = classes[name]
         fields = {f.name for f in dataclasses.fields(cls)}
         kwargs = {k: from_dict(v) for k, v in d.items() if k in fields}
+        for (cls_name, field), value in SAVED_BEFORE_FIELD.items():
+            if cls_name == name and field not in d:
+                kwargs[field] = value
         return cls(**kwargs)
     if isinstance(d, list):
         return tuple(from_dict(x) for x in d)

@@ -24,3 +24,13 @@ def test_demos_set_uses_the_same_parser():
 def test_bad_action_repr_is_named():
     with pytest.raises(ValueError, match="task.action_repr must be one of delta, setpoint"):
         config.apply_overrides(config.preset("quickstart"), ["task.action_repr=absolute"])
+
+
+def test_a_run_saved_before_set_point_actions_evaluates_with_increments():
+    """Runs saved before task.action_repr existed were trained on the env's increments; reading their
+    config with today's default ('setpoint') made `secd eval` of such a checkpoint score 0.00 instead of
+    its 0.39 (measured on the quickstart's earlier checkpoint)."""
+    saved = config.to_dict(config.preset("quickstart"))
+    del saved["task"]["action_repr"]
+    assert config.from_dict(saved).task.action_repr == "delta"
+    assert config.from_dict(config.to_dict(config.preset("quickstart"))).task.action_repr == "setpoint"
