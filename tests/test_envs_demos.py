@@ -91,3 +91,23 @@ def test_cli_arguments_are_validated():
     assert demos._parse_overrides(["belt_speed=0.2", "n_cups=2"]) == {"belt_speed": 0.2, "n_cups": 2}
     with pytest.raises(SystemExit):
         demos.main(["--task", "nope", "--out", "x.hdf5"])
+
+
+@pytest.mark.parametrize("post,want", [(0, [4, 10]), (3, [7, 10]), (50, [10, 10])])
+def test_episodes_keep_post_success_steps_up_to_the_time_limit(post, want):
+    """Trimmed `post` steps after the first success (4th step here), never past the rollout's end; a
+    failure is dropped. Pure numpy: no physics."""
+    class Stub:
+        def split_obs(self, obs):
+            return {"x": obs}
+
+    B, T = 3, 10
+    succ = np.zeros((B, T), bool)
+    succ[0, 3:] = True  # success from step 3 on
+    succ[1, 9] = True   # success at the last step
+    traj = {"success": succ, "qpos": np.zeros((B, T, 2)), "qvel": np.zeros((B, T, 2)), "mocap_pos": np.zeros((B, T, 3)),
+            "done": succ.copy(), "obs": np.arange(B * T, dtype=np.float32).reshape(B, T, 1),
+            "action": np.zeros((B, T, 10)), "reward": succ.astype(np.float32)}
+    eps = list(demos._episodes_from_batch(Stub(), traj, post_success_steps=post))
+    assert [len(e["actions"]) for e in eps] == want
+    assert all(e["dones"][-1] == 1 for e in eps)
