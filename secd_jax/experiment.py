@@ -112,8 +112,26 @@ def load_store(cfg: config_lib.ExperimentConfig, env, path, keys: tuple[str, ...
     return dataclasses.replace(store, obs={k: store.obs[k] for k in keys}, obs_keys=tuple(keys), actions=actions)
 
 
+def outlier_dims(x: np.ndarray, factor: float = 100.0) -> list[int]:
+    """Dimensions of x [N, D] whose full range exceeds `factor` times their 1-99 percentile spread (plus
+    the range floor's scale): a few extreme values (a 1e30 glitch in a file) that a min-max normaliser
+    would stretch the whole dimension for, squeezing every ordinary value onto one point."""
+    x = np.asarray(x, np.float64)
+    lo, hi = np.percentile(x, [1, 99], axis=0)
+    spread = hi - lo
+    full = x.max(0) - x.min(0)
+    return [int(i) for i in np.flatnonzero(full > factor * (spread + 1e-3))]
+
+
 def fit_normalizers(cfg: config_lib.ExperimentConfig, train_store) -> dict:
-    """The run's min-max normalisers, fitted on the training split with the task's range floors."""
+    """The run's min-max normalisers, fitted on the training split with the task's range floors; warns
+    about dimensions stretched by outliers (`outlier_dims`)."""
+    for name, x in (("observation", train_store.state_obs()), ("action", train_store.actions)):
+        bad = outlier_dims(x)
+        if bad:
+            log(f"warning: {name} dimension(s) {bad} of the training data hold extreme outliers (range more than "
+                f"100x their 1-99 percentile spread, e.g. max |x| {np.abs(np.asarray(x)[:, bad[0]]).max():.3g}); the "
+                "min-max normaliser will squeeze their ordinary values together: check the demonstrations")
     return {
         "obs": normalizer.fit(train_store.state_obs(), "limits", min_range=cfg.task.obs_min_range),
         "action": normalizer.fit(train_store.actions, "limits", min_range=cfg.task.action_min_range),

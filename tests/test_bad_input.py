@@ -177,3 +177,14 @@ def test_a_diverging_run_stops_with_an_error(tmp_path, tiny_cup_place_demos, tin
                         "--train.lr=1e30", "--train.warmup=0"], capsys)
     assert rc == 1 and "training diverged" in err and "train.lr" in err, err
     assert not (out / "results.json").exists()
+
+
+def test_an_extreme_outlier_in_the_data_is_named():
+    rng = np.random.default_rng(0)
+    x = rng.normal(0.0, 0.1, (500, 4))
+    assert experiment.outlier_dims(x) == []
+    x[17, 2] = 1e30
+    assert experiment.outlier_dims(x) == [2]
+    # a genuinely wide but well-spread dimension is not an outlier
+    x[:, 1] = rng.uniform(-100.0, 100.0, 500)
+    assert experiment.outlier_dims(x) == [2]
