@@ -40,7 +40,9 @@ class TaskConfig:
     closed loop drives the policy's input far outside its training range; 0 = Diffusion Policy's rule.
 
     demo_post_success: control steps each generated demonstration keeps after its first success (the
-    expert releasing the cup and retreating); 0 ends it at the success.
+    expert releasing the cup and retreating); 0 ends it at the success, one step after the release, so
+    no demonstration shows what follows a placement and a policy that sets the cup down a step early or
+    late parks there, holding it (measured in the README's Task results).
 
     action_repr: what the policy's position commands mean. 'delta' = the env's own action (set-point
     increments, dpos in [-1, 1]); 'setpoint' = the absolute TCP set-point each command asks for, in
@@ -60,7 +62,7 @@ class TaskConfig:
     obs_min_range: float = 0.05
     action_min_range: float = 0.05
     action_repr: str = "setpoint"
-    demo_post_success: int = 0
+    demo_post_success: int = 10
 
     def __post_init__(self):
         if isinstance(self.env, Mapping):
@@ -272,7 +274,7 @@ def _config_classes() -> dict[str, type]:
 # Settings whose default changed after runs had been saved without them: a saved config that lacks one
 # was trained with the value here, not with today's default. (A setting added with the behaviour older
 # runs already had needs no entry: its default is that behaviour.)
-SAVED_BEFORE_FIELD = {("TaskConfig", "action_repr"): "delta"}
+SAVED_BEFORE_FIELD = {("TaskConfig", "action_repr"): "delta", ("TaskConfig", "demo_post_success"): 0}
 
 
 def from_dict(d: Any) -> Any:
