@@ -10,6 +10,10 @@ It keeps the n_obs_steps observation history, calls the policy when its queue of
 starting at plan index n_obs_steps - 1 (the chunk's step aligned with the newest observation, as in
 Diffusion Policy). `last_clock` holds the predicted clock phi `[H]` of the current chunk for
 inspection (None for families without a clock). The closed-loop evaluator (`secd_jax.evaluate`) does the same inside one compiled scan.
+Commands come in the policy's action representation: with `task.action_repr='setpoint'` (the default)
+the position part is the absolute TCP set-point to command; for the simulated envs, turn it into their
+increment with `envs.gripper.delta_action(state.info["setpoint"], action, env.config.action_scale)`, as
+the evaluator does.
 """
 
 from __future__ import annotations
