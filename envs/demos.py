@@ -165,8 +165,16 @@ def _episodes_from_batch(env, traj: dict, keep_failures: bool = False, post_succ
         }
 
 
+# Control steps a generated demonstration keeps after its first success (the expert's release and
+# retreat). Ending at the success leaves the placed-but-held state out of the data, and a policy that
+# sets the cup down a step early or late then parks there (README, Task results). The one default of
+# `secd demos --post-success`, `generate` and `TaskConfig.demo_post_success`.
+POST_SUCCESS_STEPS = 10
+
+
 def generate(env, episodes: int, *, batch: int = 256, seed: int = 0, noise: float = 1.0, chunk: int = 40,
-             max_batches: int | None = None, progress: bool = True, post_success_steps: int = 0) -> tuple[list[dict], dict]:
+             max_batches: int | None = None, progress: bool = True,
+             post_success_steps: int = POST_SUCCESS_STEPS) -> tuple[list[dict], dict]:
     """Roll out the expert in batches until `episodes` successful episodes are collected.
 
     post_success_steps: control steps kept after the first success (the expert's release and retreat),
@@ -237,6 +245,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--noise", type=float, default=1.0, help="expert noise scale (0 = deterministic)")
     p.add_argument("--chunk", type=int, default=40, help="control steps per compiled rollout call")
+    p.add_argument("--post-success", type=int, default=POST_SUCCESS_STEPS, metavar="STEPS",
+                   help=f"control steps kept after each episode's first success (default {POST_SUCCESS_STEPS})")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="env config override")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
@@ -247,8 +257,8 @@ def main(argv: list[str] | None = None) -> int:
         raise ValueError(f"--episodes must be >= 1; got {a.episodes}")
     env = envs.make(a.task, **_parse_overrides(a.set))
     eps, stats = generate(env, a.episodes, batch=a.batch, seed=a.seed, noise=a.noise, chunk=a.chunk,
-                          progress=not a.no_progress)
-    meta = dict(env_args(env), generator={"seed": a.seed, "noise": a.noise, **stats})
+                          progress=not a.no_progress, post_success_steps=a.post_success)
+    meta = dict(env_args(env), generator={"seed": a.seed, "noise": a.noise, "post_success_steps": a.post_success, **stats})
     write_demos(a.out, eps, meta)
     print(json.dumps({"out": a.out, "episodes": len(eps), **stats}))
     return 0 if len(eps) == a.episodes else 1

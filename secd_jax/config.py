@@ -15,6 +15,7 @@ import dataclasses
 import json
 from typing import Any, Mapping, Sequence
 
+from envs.demos import POST_SUCCESS_STEPS
 from secd_jax import _validate as V
 from secd_jax.evaluate import EvalConfig
 from secd_jax.policies.base import NetworkConfig
@@ -62,7 +63,7 @@ class TaskConfig:
     obs_min_range: float = 0.05
     action_min_range: float = 0.05
     action_repr: str = "setpoint"
-    demo_post_success: int = 10
+    demo_post_success: int = POST_SUCCESS_STEPS
 
     def __post_init__(self):
         if isinstance(self.env, Mapping):

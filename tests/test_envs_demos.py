@@ -111,3 +111,27 @@ def test_episodes_keep_post_success_steps_up_to_the_time_limit(post, want):
     eps = list(demos._episodes_from_batch(Stub(), traj, post_success_steps=post))
     assert [len(e["actions"]) for e in eps] == want
     assert all(e["dones"][-1] == 1 for e in eps)
+
+
+@pytest.mark.parametrize("argv,want", [([], None), (["--post-success", "0"], 0), (["--post-success", "4"], 4)])
+def test_demos_cli_keeps_the_same_post_success_steps_as_a_run(monkeypatch, tmp_path, argv, want):
+    """`secd demos` once wrote demos trimmed at the success while `secd train`'s generated ones kept 10
+    steps after it: a file made by the CLI trained a different policy. Both read one default now, and
+    the file's metadata records what was kept. No physics: generate is stubbed."""
+    from secd_jax.config import TaskConfig
+
+    seen = {}
+
+    def fake_generate(env, episodes, **kw):
+        seen.update(kw)
+        return [], {"attempts": 0, "successes": 0, "success_rate": 0.0, "seconds": 0.0}
+
+    monkeypatch.setattr(demos, "generate", fake_generate)
+    monkeypatch.setattr(demos, "write_demos", lambda path, eps, meta: seen.update(meta=meta))
+    monkeypatch.setattr(demos, "env_args", lambda env: {})
+    monkeypatch.setattr(envs, "make", lambda name, **kw: object())
+    demos.main(["--task", "cup_place", "--out", str(tmp_path / "d.hdf5"), "--no-progress", *argv])
+    expected = TaskConfig().demo_post_success if want is None else want
+    assert TaskConfig().demo_post_success == demos.POST_SUCCESS_STEPS == 10
+    assert seen["post_success_steps"] == expected
+    assert seen["meta"]["generator"]["post_success_steps"] == expected
