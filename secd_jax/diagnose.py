@@ -64,9 +64,9 @@ def _py(x: Any) -> Any:
 
 
 def _wilson(successes: int, trials: int) -> list[float]:
-    from secd_jax import evaluate
+    from secd_jax import stats
 
-    return list(evaluate.wilson_interval(int(successes), int(trials)))
+    return list(stats.wilson_interval(int(successes), int(trials)))
 
 
 def _layout(env) -> dict[str, int]:

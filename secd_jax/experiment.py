@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from secd_jax import _io, checkpoint, config as config_lib, data as data_lib, evaluate, normalizer, tensorboard, train
+from secd_jax import _io, checkpoint, config as config_lib, data as data_lib, evaluate, normalizer, stats, tensorboard, train
 from secd_jax.policies import registry
 
 
@@ -234,11 +234,11 @@ def obs_names(env, keys: tuple) -> list[str]:
 
 
 def evaluation_summary(prep: Prepared, rollout_out) -> dict[str, Any]:
-    """`evaluate.summarize` plus the closed-loop input-range report of the policy's observations."""
+    """`stats.summarize` plus the closed-loop input-range report of the policy's observations."""
     res = jax.device_get(rollout_out)
-    summary = evaluate.summarize(res)
+    summary = stats.summarize(res)
     if "obs_min" in res:
-        report = evaluate.obs_range_report(res["obs_min"][:, prep.obs_index], res["obs_max"][:, prep.obs_index],
+        report = stats.obs_range_report(res["obs_min"][:, prep.obs_index], res["obs_max"][:, prep.obs_index],
                                            prep.normalizers["obs"], obs_names(prep.env, prep.obs_keys))
         summary["obs_range"] = {"worst": report["worst"], "worst_max_abs": report["worst_max_abs"],
                                 "episodes_outside_any": report["episodes_outside_any"],
@@ -458,7 +458,7 @@ def run(cfg: config_lib.ExperimentConfig) -> dict[str, Any]:
     for board in boards:
         board.close()
 
-    per_seed = [evaluate.training_report(h) for h in history]
+    per_seed = [stats.training_report(h) for h in history]
     results = {
         "task": cfg.task.name,
         "policy": policy.name,
@@ -469,7 +469,7 @@ def run(cfg: config_lib.ExperimentConfig) -> dict[str, Any]:
         "steps": int(jax.device_get(state.step)[0]),
         "skipped_updates": np.asarray(jax.device_get(state.skipped)).tolist(),
         "per_seed": per_seed,
-        "across_seeds": evaluate.seeds_report(per_seed),
+        "across_seeds": stats.seeds_report(per_seed),
         "final_eval": [h[-1] for h in history],
         "device": str(jax.devices()[0]),
     }

@@ -22,7 +22,8 @@ import pytest
 import envs
 from envs import assets, demos
 from secd_jax import checkpoint, config as config_lib, data as data_lib, diagnose, experiment, normalizer, train
-from secd_jax.evaluate import EvalConfig, wilson_interval
+from secd_jax.evaluate import EvalConfig
+from secd_jax.stats import wilson_interval
 from secd_jax.policies.base import NetworkConfig
 from secd_jax.policies.secd import SECDConfig
 

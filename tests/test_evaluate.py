@@ -1,14 +1,13 @@
 """Closed-loop evaluator: cadence, delay semantics, termination, Wilson intervals, expert parity."""
 
 import dataclasses
-import math
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from secd_jax import evaluate
+from secd_jax import evaluate, stats
 from envs.base import State
 
 
@@ -121,41 +120,6 @@ def test_delay_too_long_is_rejected():
         evaluate.make_rollout(CounterEnv(), _chunk_planner(0.1), evaluate.EvalConfig(inference_delay=8))
 
 
-@pytest.mark.parametrize(
-    "k, n, lo, hi",
-    [(0, 10, 0.0, 0.27753), (5, 10, 0.23659, 0.76341), (10, 10, 0.72247, 1.0), (81, 100, 0.72220, 0.87485)],
-)
-def test_wilson_interval_known_values(k, n, lo, hi):
-    got = evaluate.wilson_interval(k, n)
-    np.testing.assert_allclose(got, (lo, hi), atol=1e-4)
-
-
-def test_wilson_bad_input():
-    with pytest.raises(ValueError):
-        evaluate.wilson_interval(3, 0)
-    with pytest.raises(ValueError):
-        evaluate.wilson_interval(11, 10)
-
-
-def test_summaries_and_reports():
-    res = {
-        "success": np.array([1, 0, 1, 1], bool),
-        "length": np.array([10, 40, 12, 20]),
-        "policy_calls": np.array([2, 5, 2, 3]),
-        "active": np.array([[1, 0], [1, 1], [1, 1], [1, 0]], bool),
-        "delivered": np.array([[1, 0], [1, 0], [1, 1], [1, 0]], bool),
-        "is_pair": np.array([0, 1, 1, 0], bool),
-    }
-    s = evaluate.summarize(res)
-    assert s["success_rate"] == 0.75 and s["pair_success_rate"] == 0.5 and s["single_success_rate"] == 1.0
-    assert s["pair_second_cup_delivered_rate"] == 0.5
-    assert s["cups_delivered_rate"] == 5 / 6
-    rep = evaluate.training_report([{"success_rate": r} for r in (0.1, 0.5, 0.4, 0.6, 0.7, 0.2, 0.3)])
-    assert rep["best"] == 0.7 and math.isclose(rep["final5_mean"], (0.4 + 0.6 + 0.7 + 0.2 + 0.3) / 5)
-    across = evaluate.seeds_report([{"best": 0.5, "final5_mean": 0.4}, {"best": 0.7, "final5_mean": 0.6}])
-    assert math.isclose(across["best"]["mean"], 0.6) and across["best"]["std"] > 0
-
-
 def test_planner_without_a_clock_runs_and_returns_no_phi():
     """Families without an execution clock (DP, flow, ...) plan (chunk, None): no phi in the results."""
     env = CounterEnv(goal=1e9)
@@ -197,8 +161,8 @@ def test_rollout_records_the_range_of_observations_and_the_report_flags_excursio
     from secd_jax import normalizer
 
     norm = normalizer.fit(np.array([[0.0, 0.0], [20.0, 40.0]]))  # trained on x in [0, 20], steps [0, 40]
-    rep = evaluate.obs_range_report(res["obs_min"], res["obs_max"], norm, ["x", "step"])
+    rep = stats.obs_range_report(res["obs_min"], res["obs_max"], norm, ["x", "step"])
     assert rep["episodes_outside_any"] == 0.0 and rep["per_dim"]["step"]["max_abs"] == pytest.approx(1.0)
     narrow = normalizer.fit(np.array([[0.0, 0.0], [5.0, 40.0]]))  # x beyond 5 was never seen
-    rep = evaluate.obs_range_report(res["obs_min"], res["obs_max"], narrow, ["x", "step"])
+    rep = stats.obs_range_report(res["obs_min"], res["obs_max"], narrow, ["x", "step"])
     assert rep["worst"] == "x" and rep["episodes_outside_any"] == 1.0 and rep["worst_max_abs"] > 2.9

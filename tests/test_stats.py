@@ -1,0 +1,44 @@
+"""Host-side statistics: Wilson intervals (golden values), one evaluation's summary, per-run and
+across-seed reports."""
+
+import math
+
+import numpy as np
+import pytest
+
+from secd_jax import stats
+
+
+@pytest.mark.parametrize(
+    "k, n, lo, hi",
+    [(0, 10, 0.0, 0.27753), (5, 10, 0.23659, 0.76341), (10, 10, 0.72247, 1.0), (81, 100, 0.72220, 0.87485)],
+)
+def test_wilson_interval_known_values(k, n, lo, hi):
+    got = stats.wilson_interval(k, n)
+    np.testing.assert_allclose(got, (lo, hi), atol=1e-4)
+
+
+def test_wilson_bad_input():
+    with pytest.raises(ValueError):
+        stats.wilson_interval(3, 0)
+    with pytest.raises(ValueError):
+        stats.wilson_interval(11, 10)
+
+
+def test_summaries_and_reports():
+    res = {
+        "success": np.array([1, 0, 1, 1], bool),
+        "length": np.array([10, 40, 12, 20]),
+        "policy_calls": np.array([2, 5, 2, 3]),
+        "active": np.array([[1, 0], [1, 1], [1, 1], [1, 0]], bool),
+        "delivered": np.array([[1, 0], [1, 0], [1, 1], [1, 0]], bool),
+        "is_pair": np.array([0, 1, 1, 0], bool),
+    }
+    s = stats.summarize(res)
+    assert s["success_rate"] == 0.75 and s["pair_success_rate"] == 0.5 and s["single_success_rate"] == 1.0
+    assert s["pair_second_cup_delivered_rate"] == 0.5
+    assert s["cups_delivered_rate"] == 5 / 6
+    rep = stats.training_report([{"success_rate": r} for r in (0.1, 0.5, 0.4, 0.6, 0.7, 0.2, 0.3)])
+    assert rep["best"] == 0.7 and math.isclose(rep["final5_mean"], (0.4 + 0.6 + 0.7 + 0.2 + 0.3) / 5)
+    across = stats.seeds_report([{"best": 0.5, "final5_mean": 0.4}, {"best": 0.7, "final5_mean": 0.6}])
+    assert math.isclose(across["best"]["mean"], 0.6) and across["best"]["std"] > 0
