@@ -1,8 +1,9 @@
-"""PyTorch reference of Diffusion Policy's ConditionalUnet1D, written from BASELINES.md section 1.
+"""PyTorch reference of Diffusion Policy's ConditionalUnet1D, written from Diffusion Policy's
+`diffusion_policy/model/diffusion/conditional_unet1d.py` (CNN variant).
 
 Benchmark / test-only (torch is not a runtime dependency of secd_jax). Module and parameter names follow
 DP exactly, so `model.load_state_dict` accepts DP checkpoints and the golden file
-/work/shared/golden/dp_unet_small.npz, and `secd_jax.nn.unet.from_torch_state_dict(model.state_dict())`
+tests/data/golden/dp_unet_small.npz, and `secd_jax.nn.torch_convert.from_torch_state_dict(model.state_dict(), cfg)`
 gives the same network in JAX.
 
 Layout: forward(sample [B, T, Da], timestep [B] or scalar, global_cond [B, G]) -> [B, T, Da], like DP

@@ -1,5 +1,6 @@
 """DP's ConditionalUnet1D: golden parity (float64), PyTorch reference parity, exact parameter counts,
-knobs (conv_impl, fuse_film, bf16 compute, second index embedding), state_dict I/O and bad inputs."""
+knobs (conv_impl, fuse_film, bf16 compute, second index embedding) and bad inputs. Reference weights are
+loaded with secd_jax.nn.torch_convert (state_dict I/O is tested in tests/test_torch_convert.py)."""
 
 from __future__ import annotations
 
@@ -16,7 +17,7 @@ import pytest
 import torch
 
 from secd_jax.nn import layers as L
-from secd_jax.nn import unet
+from secd_jax.nn import torch_convert, unet
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 _spec = importlib.util.spec_from_file_location("torch_unet", ROOT / "benchmarks" / "torch_unet.py")
@@ -59,7 +60,7 @@ def test_golden_parity_float64(x64, data_dir):
     d, meta = _golden(data_dir)
     cfg = unet.UNetConfig(**meta["config"])
     assert unet.param_count(cfg) == meta["n_params"] == 1_037_444
-    params = unet.from_torch_state_dict({k[6:]: d[k] for k in d.files if k.startswith("param/")}, cfg)
+    params = torch_convert.from_torch_state_dict({k[6:]: d[k] for k in d.files if k.startswith("param/")}, cfg)
     assert params["final"]["out"]["w"].dtype == jnp.float64
     y = _apply(params, cfg, jnp.asarray(d["input/sample"]), jnp.asarray(d["input/timestep"]),
                jnp.asarray(d["input/global_cond"]))
@@ -100,14 +101,11 @@ def test_random_torch_model_loads_and_matches(x64, case):
     with torch.no_grad():
         ref = model(torch.from_numpy(sample), torch.from_numpy(timestep),
                     None if cond is None else torch.from_numpy(cond)).numpy()
-    params = unet.from_torch_state_dict(model.state_dict(), cfg)
+    params = torch_convert.from_torch_state_dict(model.state_dict(), cfg)
     impl = L.CONV_IMPLS[(case + 1) % 2]  # the golden test covers 'xla' on the other corner
     y = _apply(params, cfg, jnp.asarray(sample), jnp.asarray(timestep), None if cond is None else jnp.asarray(cond),
                conv_impl=impl)
     np.testing.assert_allclose(np.asarray(y), ref, rtol=0, atol=1e-10)
-    # And back: our tree -> DP's state_dict loads strictly into the torch model.
-    sd = unet.to_torch_state_dict(params, cfg)
-    model.load_state_dict({k: torch.from_numpy(v) for k, v in sd.items()}, strict=True)
 
 
 # ------------------------------------------------------------------------------------ parameter count
@@ -128,9 +126,6 @@ def test_second_index_embedding_adds_exactly_one_encoder():
     assert unet.param_count(two) - unet.param_count(TINY) == (e * 4 * e + 4 * e) + (4 * e * e + e)
     plain = unet.param_shapes(TINY)
     assert "step_encoder2" not in plain
-    # Every leaf of DP's tree has exactly one DP state_dict name.
-    layout = unet._torch_layout(TINY)
-    assert len(layout) == len(jax.tree_util.tree_leaves(plain))
 
 
 def test_init_follows_pytorch_defaults(tiny_params):
@@ -255,32 +250,8 @@ def test_second_index_embedding(tiny_params):
         unet.apply(fresh, two, sample, ts, cond)
     with pytest.raises(ValueError, match="timestep2"):
         unet.apply(tiny_params, TINY, sample, ts, cond, timestep2=ts)
-    with pytest.raises(ValueError, match="second index embedding"):
-        unet.from_torch_state_dict({}, two)
     with pytest.raises(ValueError, match="already has"):
         unet.add_second_index_embedding(jax.random.key(0), p2, cfg2)
-
-
-# ------------------------------------------------------------------------------------ state_dict I/O
-def test_from_torch_state_dict_errors_name_the_key(tiny_params):
-    sd = unet.to_torch_state_dict(tiny_params, TINY)
-    back = unet.from_torch_state_dict(sd, TINY)
-    assert jax.tree_util.tree_structure(back) == jax.tree_util.tree_structure(tiny_params)
-    for a, b in zip(jax.tree_util.tree_leaves(back), jax.tree_util.tree_leaves(tiny_params)):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    missing = dict(sd)
-    del missing["mid_modules.1.cond_encoder.1.bias"]
-    with pytest.raises(ValueError, match=r"missing key.*mid_modules\.1\.cond_encoder\.1\.bias"):
-        unet.from_torch_state_dict(missing, TINY)
-    extra = {**sd, "local_cond_encoder.0.weight": np.zeros(3)}
-    with pytest.raises(ValueError, match=r"unexpected key.*local_cond_encoder\.0\.weight"):
-        unet.from_torch_state_dict(extra, TINY)
-    bad = {**sd, "up_modules.0.2.conv.weight": np.zeros((16, 16, 3))}
-    with pytest.raises(ValueError, match=r"'up_modules\.0\.2\.conv\.weight' has shape \(16, 16, 3\), expected \(16, 16, 4\)"):
-        unet.from_torch_state_dict(bad, TINY)
-    transposed = {**sd, "diffusion_step_encoder.1.weight": sd["diffusion_step_encoder.1.weight"].T}
-    with pytest.raises(ValueError, match=r"diffusion_step_encoder\.1\.weight"):
-        unet.from_torch_state_dict(transposed, TINY)
 
 
 # ----------------------------------------------------------------------------------------- validation

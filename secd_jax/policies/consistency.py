@@ -43,8 +43,8 @@ import numpy as np
 
 from secd_jax import _validate as V
 from secd_jax.nn import unet
+from secd_jax.policies.backbone import batch_size, check_network, make_backbone
 from secd_jax.policies.base import NetworkConfig, Policy, normalize_obs_spec
-from secd_jax.policies.diffusion import batch_size, check_network, make_backbone
 
 SIGMA_SAMPLINGS = ("lognormal", "karras")
 

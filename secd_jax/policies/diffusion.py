@@ -9,141 +9,25 @@ Samplers (one compiled function each; the encoder runs once, the denoising loop 
           n = 1 gives [0]: the network sees pure noise labelled t = 0 and returns (almost) that noise,
           which is why one-step DDIM fails (the literature's observation, kept on purpose).
 
-This module also holds what the other baselines share: `Backbone` (encoder + U-Net with the observation
-features computed once per chunk) and the schedule helpers OneDP reuses.
-
-Conventions follow diffusers' DDPMScheduler / DDIMScheduler as configured by DP (steps_offset 0,
-set_alpha_to_one True, clip_sample True): betas are computed in float64 and stored in float32 like
-diffusers does; alphas_cumprod is the float32 cumulative product.
+Shapes: batch['actions'] and sampled actions `[B, H, Da]`; obs `[B, n_obs_steps, ...]` (per key if a dict).
+The schedule math (betas, q_sample, DDPM / DDIM steps, diffusers' conventions) is in
+`secd_jax.policies.schedules`; the encoder + U-Net pair shared with the other baselines is
+`secd_jax.policies.backbone.Backbone`.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import math
-from typing import Any, NamedTuple
+from typing import Any
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from secd_jax import _validate as V
-from secd_jax.nn import encoders, unet
-from secd_jax.policies.base import NetworkConfig, Policy, check_horizon, normalize_obs_spec
+from secd_jax.policies import backbone, schedules
+from secd_jax.policies.base import NetworkConfig, Policy, normalize_obs_spec
 
 SAMPLERS = ("ddpm", "ddim")
-
-
-# ------------------------------------------------------------------------------------------ backbone
-@dataclasses.dataclass(frozen=True)
-class Backbone:
-    """Encoder + conditional U-Net, shared by every iterative / distilled baseline.
-
-    params: {'encoder': ..., 'unet': ...}. `encode` runs once per chunk; `apply` is one network evaluation.
-    """
-
-    enc_cfg: encoders.EncoderConfig
-    unet_cfg: unet.UNetConfig
-
-    def init(self, key: jax.Array) -> dict:
-        k_enc, k_unet = jax.random.split(key)
-        return {"encoder": encoders.init(k_enc, self.enc_cfg), "unet": unet.init(k_unet, self.unet_cfg)}
-
-    def encode(self, params, obs) -> jax.Array:
-        """obs (dict or array) -> observation features `[B, G]`."""
-        return encoders.apply(params["encoder"], self.enc_cfg, obs)
-
-    def apply(self, params, cond, x, t, t2=None) -> jax.Array:
-        """cond `[B, G]`, x `[B, H, Da]`, t (and t2) `[B]` or scalar -> `[B, H, Da]`."""
-        return unet.apply(params["unet"], self.unet_cfg, x, t, cond, t2)
-
-    def apply_with_down(self, params, cond, x, t, t2=None):
-        """Output `[B, H, Da]` and the down-level maps (entry l: `[B, H / 2**l, d_l]`) of one evaluation."""
-        feats, down = unet.apply_features(params["unet"], self.unet_cfg, x, t, cond, t2, return_down=True)
-        return unet.apply_head(params["unet"], self.unet_cfg, feats), down
-
-
-def make_backbone(network: NetworkConfig, spec, n_obs_steps: int, action_dim: int, *,
-                  second_index_embedding: bool = False) -> Backbone:
-    enc_cfg = network.encoder_config(spec, n_obs_steps)
-    unet_cfg = network.unet_config(action_dim, encoders.feature_dim(enc_cfg), second_index_embedding=second_index_embedding)
-    return Backbone(enc_cfg, unet_cfg)
-
-
-def batch_size(obs) -> int:
-    return jax.tree_util.tree_leaves(obs)[0].shape[0]
-
-
-def check_network(owner: str, network: Any, horizon: int) -> None:
-    if not isinstance(network, NetworkConfig):
-        raise ValueError(f"{owner}.network must be a NetworkConfig; got {type(network).__name__}")
-    check_horizon(f"{owner}.horizon", horizon, len(network.down_dims))
-
-
-# ------------------------------------------------------------------------------------------ schedule
-class Schedule(NamedTuple):
-    """betas, alphas = 1 - betas, alphas_cumprod (ab): `[T]` each."""
-
-    betas: jax.Array
-    alphas: jax.Array
-    alphas_cumprod: jax.Array
-
-
-def squaredcos_cap_v2_betas(num_steps: int) -> np.ndarray:
-    """beta_i = min(1 - ab((i+1)/T) / ab(i/T), 0.999), ab(t) = cos(((t + 0.008)/1.008) pi/2)^2 (float64 `[T]`)."""
-    num_steps = V.check_int("num_steps", num_steps, min_value=1)
-    ab = lambda t: math.cos((t + 0.008) / 1.008 * math.pi / 2) ** 2
-    return np.array([min(1 - ab((i + 1) / num_steps) / ab(i / num_steps), 0.999) for i in range(num_steps)], np.float64)
-
-
-def make_schedule(num_steps: int = 100, dtype: Any = jnp.float32) -> Schedule:
-    """The DDPM schedule in `dtype` (float32 = diffusers: betas cast from float64, cumprod in float32)."""
-    betas = np.asarray(squaredcos_cap_v2_betas(num_steps), dtype=np.dtype(dtype))
-    alphas = (1.0 - betas).astype(betas.dtype)
-    return Schedule(jnp.asarray(betas), jnp.asarray(alphas), jnp.asarray(np.cumprod(alphas, dtype=betas.dtype)))
-
-
-def ddim_timesteps(num_inference_steps: int, num_train_steps: int = 100) -> np.ndarray:
-    """[(n-1) r, ..., r, 0] with r = T // n (diffusers' 'leading' spacing, steps_offset 0); int32 `[n]`."""
-    n = V.check_int("num_inference_steps", num_inference_steps, min_value=1, max_value=num_train_steps)
-    ratio = num_train_steps // n
-    return (np.arange(n, dtype=np.int64) * ratio)[::-1].astype(np.int32)
-
-
-def predict_x0(sched: Schedule, x_t, eps, t, clip: float | None):
-    """x0 = (x_t - sqrt(1 - ab_t) eps) / sqrt(ab_t), optionally clipped to [-clip, clip]; t int `[]`."""
-    ab = sched.alphas_cumprod[t]
-    x0 = (x_t - jnp.sqrt(1.0 - ab) * eps) / jnp.sqrt(ab)
-    return x0 if clip is None else jnp.clip(x0, -clip, clip)
-
-
-def ddpm_posterior(sched: Schedule, x0, x_t, t):
-    """q(x_{t-1} | x_t, x0): (mean, variance) with fixed_small variance; at t = 0 ab_prev = 1 (variance 0)."""
-    ab = sched.alphas_cumprod[t]
-    ab_prev = jnp.where(t > 0, sched.alphas_cumprod[jnp.maximum(t - 1, 0)], 1.0)
-    beta = sched.betas[t]
-    mean = (jnp.sqrt(ab_prev) * beta / (1.0 - ab)) * x0 + (jnp.sqrt(sched.alphas[t]) * (1.0 - ab_prev) / (1.0 - ab)) * x_t
-    var = (1.0 - ab_prev) / (1.0 - ab) * beta
-    return mean, var
-
-
-def ddpm_step(sched: Schedule, x_t, eps, t, noise, clip: float | None = 1.0):
-    """One DDPM ancestral step x_t -> x_{t-1} (noise added only for t > 0; diffusers clamps var at 1e-20)."""
-    mean, var = ddpm_posterior(sched, predict_x0(sched, x_t, eps, t, clip), x_t, t)
-    return mean + jnp.where(t > 0, jnp.sqrt(jnp.maximum(var, 1e-20)), 0.0) * noise
-
-
-def ddim_step(sched: Schedule, x_t, eps, t, t_prev, clip: float | None = 1.0):
-    """Deterministic DDIM (eta 0): x <- sqrt(ab_prev) x0 + sqrt(1 - ab_prev) eps; ab_prev = 1 for t_prev < 0."""
-    x0 = predict_x0(sched, x_t, eps, t, clip)
-    ab_prev = jnp.where(t_prev >= 0, sched.alphas_cumprod[jnp.maximum(t_prev, 0)], 1.0)
-    return jnp.sqrt(ab_prev) * x0 + jnp.sqrt(1.0 - ab_prev) * eps
-
-
-def q_sample(sched: Schedule, a, noise, t):
-    """x_t = sqrt(ab_t) a + sqrt(1 - ab_t) e; a, noise `[B, H, Da]`, t int `[B]`."""
-    ab = sched.alphas_cumprod[t][:, None, None]
-    return jnp.sqrt(ab) * a + jnp.sqrt(1.0 - ab) * noise
 
 
 # --------------------------------------------------------------------------------------------- policy
@@ -169,7 +53,7 @@ class DiffusionConfig:
     network: NetworkConfig = NetworkConfig()
 
     def __post_init__(self):
-        check_network("DiffusionConfig", self.network, self.horizon)
+        backbone.check_network("DiffusionConfig", self.network, self.horizon)
         V.check_int("DiffusionConfig.n_obs_steps", self.n_obs_steps, min_value=1)
         V.check_int("DiffusionConfig.num_train_steps", self.num_train_steps, min_value=2)
         if self.sampler not in SAMPLERS:
@@ -190,8 +74,8 @@ def make(cfg: DiffusionConfig, obs_spec: Any, action_dim: int) -> Policy:
         raise ValueError(f"cfg must be a DiffusionConfig; got {type(cfg).__name__}")
     spec = normalize_obs_spec(obs_spec)
     da = V.check_int("action_dim", action_dim, min_value=1)
-    net = make_backbone(cfg.network, spec, cfg.n_obs_steps, da)
-    sched = make_schedule(cfg.num_train_steps)
+    net = backbone.make_backbone(cfg.network, spec, cfg.n_obs_steps, da)
+    sched = schedules.make_schedule(cfg.num_train_steps)
     h, T = cfg.horizon, cfg.num_train_steps
     clip = cfg.clip_value if cfg.clip_sample else None
 
@@ -200,7 +84,7 @@ def make(cfg: DiffusionConfig, obs_spec: Any, action_dim: int) -> Policy:
         k_t, k_e = jax.random.split(key)
         t = jax.random.randint(k_t, (a.shape[0],), 0, T)
         noise = jax.random.normal(k_e, a.shape, a.dtype)
-        eps = net.apply(params, net.encode(params, batch["obs"]), q_sample(sched, a, noise, t), t.astype(jnp.float32))
+        eps = net.apply(params, net.encode(params, batch["obs"]), schedules.q_sample(sched, a, noise, t), t.astype(jnp.float32))
         loss = jnp.mean(jnp.square(eps - noise))
         return loss, {"eps_mse": loss}
 
@@ -209,7 +93,7 @@ def make(cfg: DiffusionConfig, obs_spec: Any, action_dim: int) -> Policy:
         sampler = cfg.sampler if sampler is None else sampler
         if sampler not in SAMPLERS:
             raise ValueError(f"sampler must be one of {SAMPLERS}; got {sampler!r}")
-        b = batch_size(obs)
+        b = backbone.batch_size(obs)
         cond = net.encode(params, obs)
         k0, k_loop = jax.random.split(key)
         x = jax.random.normal(k0, (b, h, da), jnp.float32)
@@ -217,17 +101,17 @@ def make(cfg: DiffusionConfig, obs_spec: Any, action_dim: int) -> Policy:
             def body(i, x):
                 t = T - 1 - i
                 eps = net.apply(params, cond, x, jnp.full((b,), t, jnp.float32))
-                return ddpm_step(sched, x, eps, t, jax.random.normal(jax.random.fold_in(k_loop, i), x.shape), clip)
+                return schedules.ddpm_step(sched, x, eps, t, jax.random.normal(jax.random.fold_in(k_loop, i), x.shape), clip)
 
             return jax.lax.fori_loop(0, T, body, x)
         n = cfg.num_inference_steps if num_steps is None else num_steps
-        ts = jnp.asarray(ddim_timesteps(n, T))
+        ts = jnp.asarray(schedules.ddim_timesteps(n, T))
         ratio = T // n
 
         def body(i, x):
             t = ts[i]
             eps = net.apply(params, cond, x, jnp.full((b,), t, jnp.float32))
-            return ddim_step(sched, x, eps, t, t - ratio, clip)
+            return schedules.ddim_step(sched, x, eps, t, t - ratio, clip)
 
         return jax.lax.fori_loop(0, n, body, x)
 

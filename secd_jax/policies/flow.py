@@ -15,8 +15,8 @@ import jax
 import jax.numpy as jnp
 
 from secd_jax import _validate as V
+from secd_jax.policies.backbone import batch_size, check_network, make_backbone
 from secd_jax.policies.base import NetworkConfig, Policy, normalize_obs_spec
-from secd_jax.policies.diffusion import batch_size, check_network, make_backbone
 
 
 @dataclasses.dataclass(frozen=True)

@@ -36,8 +36,10 @@ import jax
 import jax.numpy as jnp
 
 from secd_jax import _validate as V
+from secd_jax.policies.backbone import batch_size, make_backbone
 from secd_jax.policies.base import Policy, normalize_obs_spec
-from secd_jax.policies.diffusion import DiffusionConfig, batch_size, make_backbone, make_schedule, q_sample
+from secd_jax.policies.diffusion import DiffusionConfig
+from secd_jax.policies.schedules import make_schedule, q_sample
 
 VARIANTS = ("S", "D")
 

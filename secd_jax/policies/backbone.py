@@ -1,0 +1,67 @@
+"""Network plumbing shared by the iterative and distilled policy families (DP, flow matching, MeanFlow,
+EDM / consistency, OneDP): the encoder + conditional U-Net pair and the config / batch helpers around it.
+
+`Backbone` holds an observation encoder (`secd_jax.nn.encoders`) and DP's ConditionalUnet1D
+(`secd_jax.nn.unet`); its parameters are {'encoder': ..., 'unet': ...}. The observation features are
+computed once per chunk (`encode`: obs -> [B, G]) and fed as the U-Net's global condition to every
+network evaluation (`apply`: x [B, H, Da], t (and t2) [B] or scalar -> [B, H, Da]).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+
+from secd_jax.nn import encoders, unet
+from secd_jax.policies.base import NetworkConfig, check_horizon
+
+
+@dataclasses.dataclass(frozen=True)
+class Backbone:
+    """Encoder + conditional U-Net, shared by every iterative / distilled baseline.
+
+    params: {'encoder': ..., 'unet': ...}. `encode` runs once per chunk; `apply` is one network evaluation.
+    """
+
+    enc_cfg: encoders.EncoderConfig
+    unet_cfg: unet.UNetConfig
+
+    def init(self, key: jax.Array) -> dict:
+        k_enc, k_unet = jax.random.split(key)
+        return {"encoder": encoders.init(k_enc, self.enc_cfg), "unet": unet.init(k_unet, self.unet_cfg)}
+
+    def encode(self, params, obs) -> jax.Array:
+        """obs (dict or array) -> observation features `[B, G]`."""
+        return encoders.apply(params["encoder"], self.enc_cfg, obs)
+
+    def apply(self, params, cond, x, t, t2=None) -> jax.Array:
+        """cond `[B, G]`, x `[B, H, Da]`, t (and t2) `[B]` or scalar -> `[B, H, Da]`."""
+        return unet.apply(params["unet"], self.unet_cfg, x, t, cond, t2)
+
+    def apply_with_down(self, params, cond, x, t, t2=None):
+        """Output `[B, H, Da]` and the down-level maps (entry l: `[B, H / 2**l, d_l]`) of one evaluation."""
+        feats, down = unet.apply_features(params["unet"], self.unet_cfg, x, t, cond, t2, return_down=True)
+        return unet.apply_head(params["unet"], self.unet_cfg, feats), down
+
+
+def make_backbone(network: NetworkConfig, spec, n_obs_steps: int, action_dim: int, *,
+                  second_index_embedding: bool = False) -> Backbone:
+    """The Backbone of `network` for a normalised obs spec, n_obs_steps of history and action dim Da
+    (second_index_embedding: a U-Net with a second index input t2, for two-time families)."""
+    enc_cfg = network.encoder_config(spec, n_obs_steps)
+    unet_cfg = network.unet_config(action_dim, encoders.feature_dim(enc_cfg), second_index_embedding=second_index_embedding)
+    return Backbone(enc_cfg, unet_cfg)
+
+
+def batch_size(obs) -> int:
+    """B of an observation batch (dict or array): the leading dim of its first leaf."""
+    return jax.tree_util.tree_leaves(obs)[0].shape[0]
+
+
+def check_network(owner: str, network: Any, horizon: int) -> None:
+    """Config validation: `network` is a NetworkConfig and `horizon` suits its number of U-Net levels."""
+    if not isinstance(network, NetworkConfig):
+        raise ValueError(f"{owner}.network must be a NetworkConfig; got {type(network).__name__}")
+    check_horizon(f"{owner}.horizon", horizon, len(network.down_dims))
