@@ -8,6 +8,9 @@
     run_dir/ckpt_*.npz/.json   checkpoints (see secd_jax.checkpoint); best.npz; last.json
     run_dir/results.json       per-seed best / final-five mean, across-seed mean and std, last eval
     run_dir/videos/*.mp4/.png  rollouts of the final EMA policy; run_dir/clock.png the predicted clock
+                               (secd_jax.media)
+The trainer's callback is composed from secd_jax.progress (metrics log, divergence guard, evaluator,
+checkpointer).
 """
 
 from __future__ import annotations
@@ -22,12 +25,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from secd_jax import _io, checkpoint, config as config_lib, data as data_lib, evaluate, normalizer, stats, tensorboard, train
+from secd_jax import (_io, checkpoint, config as config_lib, data as data_lib, evaluate, media, normalizer, progress,
+                      stats, train)
 from secd_jax.policies import registry
 
 
-class TrainingDiverged(RuntimeError):
-    """Most optimiser updates of a seed were non-finite and skipped (`run.max_skipped_fraction`)."""
+TrainingDiverged = progress.TrainingDiverged  # raised by `run`; defined with the guard that raises it
 
 
 def log(msg: str) -> None:
@@ -389,74 +392,28 @@ def run(cfg: config_lib.ExperimentConfig) -> dict[str, Any]:
 
     rollout = evaluate.make_rollout(env, planner, cfg.eval)
     eval_keys = evaluate.episode_keys(cfg.eval)
-    # a fresh start never appends to rows of an earlier attempt; a resume appends after the trimmed rows
-    metrics_file = open(run_dir / "metrics.jsonl", "a" if previous is not None else "w")
-    boards = [tensorboard.SummaryWriter(run_dir / "tensorboard" / f"seed_{s}") for s in range(tcfg.seeds)] if cfg.run.tensorboard else []
-    best = {"value": max([h[-1]["success_rate"] for h in history if h] or [-1.0])}
     n_params = policy.param_count(_seed_params(state, 0))
-
-    def evaluate_all(st):
-        out = []
-        for s in range(tcfg.seeds):
-            out.append(evaluation_summary(prep, rollout(_seed_params(st, s), eval_keys)))
-        return out
-
-    def callback(iteration: int, st: train.TrainState, metrics: dict) -> None:
-        step = iteration * tcfg.steps_per_iter
-        last = step >= tcfg.steps
-        skipped = np.asarray(jax.device_get(st.skipped))
-        frac = skipped / max(step, 1)
-        if iteration % cfg.run.log_every == 0 or last:
-            row = {"kind": "train", "step": step, **{k: np.asarray(v).tolist() for k, v in metrics.items()}}
-            row["skipped_updates"] = skipped.tolist()
-            metrics_file.write(json.dumps(row) + "\n")
-            metrics_file.flush()
-            for s, board in enumerate(boards):
-                board.scalars(step, {f"train/{k}": np.asarray(v)[s] for k, v in metrics.items() if np.ndim(v) == 1})
-        if np.any(frac > cfg.run.max_skipped_fraction):
-            metrics_file.flush()
-            raise TrainingDiverged(
-                f"training diverged: {skipped.tolist()} of {step} updates per seed were skipped as non-finite "
-                f"(more than run.max_skipped_fraction {cfg.run.max_skipped_fraction:g}); lower train.lr or set "
-                f"train.clip_norm. Checkpoints stop at the last one before this step.")
-        if skipped.any() and (iteration % cfg.run.log_every == 0 or last):
-            log(f"warning: step {step}: {skipped.tolist()} updates per seed skipped as non-finite so far")
-        evaluated = False
-        if iteration % cfg.run.eval_every == 0 or last:
-            results = evaluate_all(st)
-            for s, r in enumerate(results):
-                history[s].append(dict(r, step=step))
-            evaluated = True
-            rates = [r["success_rate"] for r in results]
-            for board, r in zip(boards, results):
-                scalars = {f"eval/{k}": v for k, v in r.items() if isinstance(v, (int, float))}
-                if "obs_range" in r:
-                    scalars["eval/obs_worst_max_abs"] = r["obs_range"]["worst_max_abs"]
-                    scalars["eval/obs_episodes_outside"] = r["obs_range"]["episodes_outside_any"]
-                scalars["eval/success_ci95_low"], scalars["eval/success_ci95_high"] = r["success_ci95"]
-                board.scalars(step, scalars)
-            metrics_file.write(json.dumps({"kind": "eval", "step": step, "per_seed": results}) + "\n")
-            metrics_file.flush()
-            ood = results[0].get("obs_range", {})
-            log(f"step {step}: success {np.mean(rates):.3f} per seed {rates} "
-                f"(95% CI seed 0: [{results[0]['success_ci95'][0]:.2f}, {results[0]['success_ci95'][1]:.2f}])"
-                + (f"; inputs: {ood['episodes_outside_any']:.0%} of episodes left the training range, furthest "
-                   f"{ood['worst']} at |{ood['worst_max_abs']:.1f}|" if ood else ""))
-        if iteration % cfg.run.checkpoint_every == 0 or last:
-            mean_rate = float(np.mean([h[-1]["success_rate"] for h in history])) if all(history) else -1.0
-            is_best = evaluated and mean_rate > best["value"]
-            if is_best:
-                best["value"] = mean_rate
-            tree = {"state": st, "normalizers": {"obs": obs_norm, "action": action_norm}}
-            checkpoint.save(run_dir, step, tree, config=cfg_dict, metrics={"eval_history": history},
-                            keep_last=cfg.run.keep_last, is_best=is_best)
+    # a fresh start never appends to rows of an earlier attempt; a resume appends after the trimmed rows
+    metrics_log = progress.MetricsLog(
+        run_dir / "metrics.jsonl", every=cfg.run.log_every, append=previous is not None,
+        board_dirs=[run_dir / "tensorboard" / f"seed_{s}" for s in range(tcfg.seeds)] if cfg.run.tensorboard else ())
+    evaluator = progress.Evaluator(lambda st, s: evaluation_summary(prep, rollout(_seed_params(st, s), eval_keys)),
+                                   tcfg.seeds, every=cfg.run.eval_every, metrics_log=metrics_log, log=log,
+                                   history=history)
+    callback = progress.compose(
+        tcfg.steps_per_iter, tcfg.steps,
+        metrics_log,
+        progress.DivergenceGuard(cfg.run.max_skipped_fraction, every=cfg.run.log_every, log=log),
+        evaluator,
+        progress.Checkpointer(run_dir, every=cfg.run.checkpoint_every, keep_last=cfg.run.keep_last, config=cfg_dict,
+                              normalizers={"obs": obs_norm, "action": action_norm}, evaluator=evaluator))
 
     t0 = time.time()
-    state = train.fit(policy, tcfg, dataset, sampler, state, callback=callback, progress=cfg.run.progress)
+    try:
+        state = train.fit(policy, tcfg, dataset, sampler, state, callback=callback, progress=cfg.run.progress)
+    finally:  # a diverged or interrupted run keeps every row written so far
+        metrics_log.close()
     train_seconds = time.time() - t0
-    metrics_file.close()
-    for board in boards:
-        board.close()
 
     per_seed = [stats.training_report(h) for h in history]
     results = {
@@ -474,64 +431,8 @@ def run(cfg: config_lib.ExperimentConfig) -> dict[str, Any]:
         "device": str(jax.devices()[0]),
     }
     if cfg.run.videos:
-        results["media"] = media(cfg, env, planner, _seed_params(state, 0), run_dir)
+        results["media"] = media.episode_media(cfg, env, planner, _seed_params(state, 0), run_dir)
+        if "video_error" in results["media"]:
+            log(f"videos skipped: {results['media']['video_error']}")
     _io.atomic_write_text(run_dir / "results.json", json.dumps(results, indent=1, default=float) + "\n")
     return results
-
-
-def media(cfg, env, planner, params, run_dir: pathlib.Path) -> dict[str, Any]:
-    """Videos + contact sheets of the first episodes and the clock plot of episode 0."""
-    from envs import render
-
-    n = cfg.run.videos
-    vcfg = evaluate.EvalConfig(num_episodes=n, n_execute=cfg.eval.n_execute, inference_delay=cfg.eval.inference_delay,
-                               episode_length=cfg.eval.episode_length, seed=cfg.eval.seed)
-    rollout = evaluate.make_rollout(env, planner, vcfg, record_qpos=True)
-    res = jax.device_get(rollout(params, evaluate.episode_keys(vcfg)))
-    out: dict[str, Any] = {}
-    if "phi" in res:  # methods with an execution clock
-        out["clock_plot"] = str(plot_clock(res["phi"][0], res["length"][0], cfg.eval.n_execute, run_dir / "clock.png"))
-    m = env.mj_model
-    layout = {"qpos": int(m.nq), "qvel": int(m.nv), "mocap_pos": int(3 * m.nmocap)}
-    videos = []
-    try:
-        for i in range(n):
-            frames = render.render_states(m, res["states"][i][: int(res["length"][i])], layout, width=320, height=240)
-            path = run_dir / "videos" / f"episode_{i}_{'success' if res['success'][i] else 'failure'}.mp4"
-            render.write_mp4(frames, str(path), fps=1.0 / env.config.ctrl_dt)
-            render.write_png(render.contact_sheet(frames), str(path.with_suffix(".png")))
-            videos.append(str(path))
-    except Exception as exc:  # no GL backend on this machine: keep the run's results, say why
-        out["video_error"] = f"{type(exc).__name__}: {exc}"
-        log(f"videos skipped: {out['video_error']} (set MUJOCO_GL=egl or osmesa)")
-    out["videos"] = videos
-    return out
-
-
-def plot_clock(phi: np.ndarray, length: int, n_execute: int, path: pathlib.Path) -> pathlib.Path:
-    """phi(u) against u for every chunk planned in one episode (colour = time of the plan)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    phi = np.asarray(phi)
-    chunks = max(1, -(-int(length) // n_execute))
-    phi = phi[:chunks]
-    u = np.linspace(0, 1, phi.shape[-1])
-    fig, ax = plt.subplots(figsize=(5, 4), dpi=120)
-    cmap = plt.get_cmap("viridis")
-    for i, p in enumerate(phi):
-        ax.plot(u, p, color=cmap(i / max(1, len(phi) - 1)), lw=1.2, alpha=0.9)
-    ax.plot([0, 1], [0, 1], "k--", lw=0.8, label="uniform clock")
-    ax.set_xlabel("u = h / (H - 1)")
-    ax.set_ylabel("predicted clock  phi(u)")
-    ax.set_title(f"execution clock over one episode ({len(phi)} chunks)")
-    sm = plt.cm.ScalarMappable(cmap=cmap, norm=plt.Normalize(0, len(phi) * n_execute))
-    fig.colorbar(sm, ax=ax, label="control step of the plan")
-    ax.legend(loc="upper left")
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
-    return path

@@ -1,0 +1,76 @@
+"""What a run shows rather than tells: rendered episodes (MP4 + contact-sheet PNG) and the plot of the
+predicted execution clock phi(u) of every chunk planned in one episode.
+
+    episode_media(cfg, env, planner, params, run_dir) -> {'clock_plot', 'videos', ['video_error']}
+    plot_clock(phi [chunks, H], length, n_execute, path) -> path
+"""
+
+from __future__ import annotations
+
+import pathlib
+from typing import Any
+
+import jax
+import numpy as np
+
+from secd_jax import evaluate
+
+
+def episode_media(cfg, env, planner, params, run_dir: pathlib.Path) -> dict[str, Any]:
+    """Videos + contact sheets of the first `cfg.run.videos` episodes and the clock plot of episode 0.
+
+    Returns {'clock_plot': path (methods with a clock), 'videos': [paths], 'video_error': why none were
+    rendered (no GL backend on this machine), when so}; the run's results never depend on rendering."""
+    from envs import render
+
+    n = cfg.run.videos
+    vcfg = evaluate.EvalConfig(num_episodes=n, n_execute=cfg.eval.n_execute, inference_delay=cfg.eval.inference_delay,
+                               episode_length=cfg.eval.episode_length, seed=cfg.eval.seed)
+    rollout = evaluate.make_rollout(env, planner, vcfg, record_qpos=True)
+    res = jax.device_get(rollout(params, evaluate.episode_keys(vcfg)))
+    out: dict[str, Any] = {}
+    if "phi" in res:  # methods with an execution clock
+        out["clock_plot"] = str(plot_clock(res["phi"][0], res["length"][0], cfg.eval.n_execute, run_dir / "clock.png"))
+    m = env.mj_model
+    layout = {"qpos": int(m.nq), "qvel": int(m.nv), "mocap_pos": int(3 * m.nmocap)}
+    videos = []
+    try:
+        for i in range(n):
+            frames = render.render_states(m, res["states"][i][: int(res["length"][i])], layout, width=320, height=240)
+            path = run_dir / "videos" / f"episode_{i}_{'success' if res['success'][i] else 'failure'}.mp4"
+            render.write_mp4(frames, str(path), fps=1.0 / env.config.ctrl_dt)
+            render.write_png(render.contact_sheet(frames), str(path.with_suffix(".png")))
+            videos.append(str(path))
+    except Exception as exc:  # no GL backend on this machine: keep the run's results, say why
+        out["video_error"] = f"{type(exc).__name__}: {exc} (set MUJOCO_GL=egl or osmesa)"
+    out["videos"] = videos
+    return out
+
+
+def plot_clock(phi: np.ndarray, length: int, n_execute: int, path: pathlib.Path) -> pathlib.Path:
+    """phi(u) against u for every chunk planned in one episode (colour = time of the plan)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    phi = np.asarray(phi)
+    chunks = max(1, -(-int(length) // n_execute))
+    phi = phi[:chunks]
+    u = np.linspace(0, 1, phi.shape[-1])
+    fig, ax = plt.subplots(figsize=(5, 4), dpi=120)
+    cmap = plt.get_cmap("viridis")
+    for i, p in enumerate(phi):
+        ax.plot(u, p, color=cmap(i / max(1, len(phi) - 1)), lw=1.2, alpha=0.9)
+    ax.plot([0, 1], [0, 1], "k--", lw=0.8, label="uniform clock")
+    ax.set_xlabel("u = h / (H - 1)")
+    ax.set_ylabel("predicted clock  phi(u)")
+    ax.set_title(f"execution clock over one episode ({len(phi)} chunks)")
+    sm = plt.cm.ScalarMappable(cmap=cmap, norm=plt.Normalize(0, len(phi) * n_execute))
+    fig.colorbar(sm, ax=ax, label="control step of the plan")
+    ax.legend(loc="upper left")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return path

@@ -1,0 +1,163 @@
+"""The trainer's progress callback, built from small pieces (brax's progress-function shape).
+
+`train.fit` calls `callback(iteration, state, metrics)` after every host iteration (`steps_per_iter`
+optimiser steps). `compose` builds that callback from pieces, each `piece(iteration, step, state,
+metrics, last) -> None`, called in order:
+
+    MetricsLog       metrics.jsonl rows (train + eval) and TensorBoard scalars per seed
+    DivergenceGuard  warns when updates were skipped as non-finite; raises TrainingDiverged past a fraction
+    Evaluator        closed-loop evaluation of every seed every `every` iterations; keeps the history
+    Checkpointer     checkpoints every `every` iterations; best.npz by the seed-mean success
+
+A piece is due at `iteration % every == 0` and always at the last iteration. The state carries a
+leading seed axis: `state.skipped` [S], per-seed metrics [S].
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import pathlib
+from typing import Any, Callable, Sequence
+
+import jax
+import numpy as np
+
+from secd_jax import checkpoint, tensorboard
+
+
+Piece = Callable[[int, int, Any, dict, bool], None]
+
+
+class TrainingDiverged(RuntimeError):
+    """Most optimiser updates of a seed were non-finite and skipped (`run.max_skipped_fraction`)."""
+
+
+def compose(steps_per_iter: int, total_steps: int, *pieces: Piece) -> Callable[[int, Any, dict], None]:
+    """The `train.fit` callback that runs `pieces` in order with the step count and the last-call flag."""
+
+    def callback(iteration: int, state, metrics: dict) -> None:
+        step = iteration * steps_per_iter
+        last = step >= total_steps
+        for piece in pieces:
+            piece(iteration, step, state, metrics, last)
+
+    return callback
+
+
+def _due(iteration: int, every: int, last: bool) -> bool:
+    return iteration % every == 0 or last
+
+
+def _skipped(state) -> np.ndarray:
+    return np.asarray(jax.device_get(state.skipped))
+
+
+class MetricsLog:
+    """metrics.jsonl (one JSON row per logged iteration and per evaluation) plus, when `board_dirs` is
+    given, one TensorBoard writer per seed. A fresh run truncates the file; a resume appends after the
+    rows the caller kept (`append=True`)."""
+
+    def __init__(self, path: pathlib.Path, *, every: int, append: bool, board_dirs: Sequence[pathlib.Path] = ()):
+        self.every = every
+        self._file = open(path, "a" if append else "w")
+        self._boards = [tensorboard.SummaryWriter(d) for d in board_dirs]
+
+    def write(self, row: dict) -> None:
+        self._file.write(json.dumps(row) + "\n")
+        self._file.flush()
+
+    def __call__(self, iteration: int, step: int, state, metrics: dict, last: bool) -> None:
+        if not _due(iteration, self.every, last):
+            return
+        row = {"kind": "train", "step": step, **{k: np.asarray(v).tolist() for k, v in metrics.items()}}
+        row["skipped_updates"] = _skipped(state).tolist()
+        self.write(row)
+        for s, board in enumerate(self._boards):
+            board.scalars(step, {f"train/{k}": np.asarray(v)[s] for k, v in metrics.items() if np.ndim(v) == 1})
+
+    def evaluation(self, step: int, per_seed: list[dict]) -> None:
+        """One eval row (all seeds) and each seed's scalar eval metrics on its board."""
+        for board, r in zip(self._boards, per_seed):
+            scalars = {f"eval/{k}": v for k, v in r.items() if isinstance(v, (int, float))}
+            if "obs_range" in r:
+                scalars["eval/obs_worst_max_abs"] = r["obs_range"]["worst_max_abs"]
+                scalars["eval/obs_episodes_outside"] = r["obs_range"]["episodes_outside_any"]
+            scalars["eval/success_ci95_low"], scalars["eval/success_ci95_high"] = r["success_ci95"]
+            board.scalars(step, scalars)
+        self.write({"kind": "eval", "step": step, "per_seed": per_seed})
+
+    def close(self) -> None:
+        self._file.close()
+        for board in self._boards:
+            board.close()
+
+
+@dataclasses.dataclass
+class DivergenceGuard:
+    """Stops a run whose seeds skip more than `max_fraction` of their updates as non-finite (their
+    checkpoints then end at the last healthy one); warns, every `every` iterations, while any are."""
+
+    max_fraction: float
+    every: int
+    log: Callable[[str], None]
+
+    def __call__(self, iteration: int, step: int, state, metrics: dict, last: bool) -> None:
+        skipped = _skipped(state)
+        if np.any(skipped / max(step, 1) > self.max_fraction):
+            raise TrainingDiverged(
+                f"training diverged: {skipped.tolist()} of {step} updates per seed were skipped as non-finite "
+                f"(more than run.max_skipped_fraction {self.max_fraction:g}); lower train.lr or set "
+                f"train.clip_norm. Checkpoints stop at the last one before this step.")
+        if skipped.any() and _due(iteration, self.every, last):
+            self.log(f"warning: step {step}: {skipped.tolist()} updates per seed skipped as non-finite so far")
+
+
+class Evaluator:
+    """Closed-loop evaluation of every seed. `evaluate_seed(state, s) -> summary` (a `stats.summarize`
+    dict, optionally with 'obs_range'); `history[s]` collects seed s's summaries with their step, and
+    `evaluated` says whether the current iteration evaluated (the checkpointer reads both)."""
+
+    def __init__(self, evaluate_seed: Callable[[Any, int], dict], seeds: int, *, every: int, metrics_log: MetricsLog,
+                 log: Callable[[str], None], history: list[list[dict]] | None = None):
+        self.evaluate_seed, self.seeds, self.every = evaluate_seed, seeds, every
+        self.metrics_log, self.log = metrics_log, log
+        self.history: list[list[dict]] = history if history is not None else [[] for _ in range(seeds)]
+        self.evaluated = False
+
+    def __call__(self, iteration: int, step: int, state, metrics: dict, last: bool) -> None:
+        self.evaluated = _due(iteration, self.every, last)
+        if not self.evaluated:
+            return
+        results = [self.evaluate_seed(state, s) for s in range(self.seeds)]
+        for s, r in enumerate(results):
+            self.history[s].append(dict(r, step=step))
+        self.metrics_log.evaluation(step, results)
+        rates = [r["success_rate"] for r in results]
+        ood = results[0].get("obs_range", {})
+        self.log(f"step {step}: success {np.mean(rates):.3f} per seed {rates} "
+                 f"(95% CI seed 0: [{results[0]['success_ci95'][0]:.2f}, {results[0]['success_ci95'][1]:.2f}])"
+                 + (f"; inputs: {ood['episodes_outside_any']:.0%} of episodes left the training range, furthest "
+                    f"{ood['worst']} at |{ood['worst_max_abs']:.1f}|" if ood else ""))
+
+
+class Checkpointer:
+    """Saves {'state', 'normalizers'} every `every` iterations (and at the last), keeping `keep_last`;
+    a checkpoint whose iteration evaluated a new best seed-mean success is also written as best.npz."""
+
+    def __init__(self, run_dir: pathlib.Path, *, every: int, keep_last: int, config: dict, normalizers: dict,
+                 evaluator: Evaluator):
+        self.run_dir, self.every, self.keep_last = run_dir, every, keep_last
+        self.config, self.normalizers, self.evaluator = config, normalizers, evaluator
+        self.best = max([h[-1]["success_rate"] for h in evaluator.history if h] or [-1.0])
+
+    def __call__(self, iteration: int, step: int, state, metrics: dict, last: bool) -> None:
+        if not _due(iteration, self.every, last):
+            return
+        history = self.evaluator.history
+        mean_rate = float(np.mean([h[-1]["success_rate"] for h in history])) if all(history) else -1.0
+        is_best = self.evaluator.evaluated and mean_rate > self.best
+        if is_best:
+            self.best = mean_rate
+        checkpoint.save(self.run_dir, step, {"state": state, "normalizers": self.normalizers}, config=self.config,
+                        metrics={"eval_history": history}, keep_last=self.keep_last, is_best=is_best)

@@ -1,0 +1,77 @@
+"""The composable progress pieces: due iterations, the divergence guard, eval history and best.npz
+selection, and the metrics rows they write. Tiny fake states; no training."""
+
+from __future__ import annotations
+
+import json
+import types
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from secd_jax import progress
+
+
+def _state(skipped):
+    return types.SimpleNamespace(skipped=jnp.asarray(skipped))
+
+
+def test_compose_passes_step_and_last_flag_to_every_piece_in_order():
+    calls = []
+    cb = progress.compose(100, 300, lambda *a: calls.append(("a",) + a[:2] + a[4:]), lambda *a: calls.append(("b",) + a[:2] + a[4:]))
+    for it in (1, 2, 3):
+        cb(it, None, {})
+    assert calls == [("a", 1, 100, False), ("b", 1, 100, False), ("a", 2, 200, False), ("b", 2, 200, False),
+                     ("a", 3, 300, True), ("b", 3, 300, True)]
+
+
+def test_divergence_guard_warns_then_raises_past_the_fraction():
+    logged = []
+    guard = progress.DivergenceGuard(0.5, every=1, log=logged.append)
+    guard(1, 100, _state([0, 0]), {}, False)
+    assert logged == []
+    guard(2, 200, _state([0, 40]), {}, False)
+    assert "skipped" in logged[-1]
+    with pytest.raises(progress.TrainingDiverged, match="max_skipped_fraction"):
+        guard(3, 300, _state([0, 151]), {}, False)
+
+
+def test_evaluator_and_checkpointer_keep_history_and_pick_best_by_the_seed_mean(tmp_path, monkeypatch):
+    rates = iter([(0.2, 0.4), (0.6, 0.0), (0.5, 0.5)])  # seed means 0.3, 0.3, 0.5
+    current = {}
+
+    def evaluate_seed(state, s):
+        if s == 0:
+            current["r"] = next(rates)
+        r = current["r"][s]
+        return {"success_rate": r, "success_ci95": [r - 0.1, r + 0.1], "episodes": 10}
+
+    saved = []
+    monkeypatch.setattr(progress.checkpoint, "save", lambda run_dir, step, tree, **kw: saved.append((step, kw["is_best"])))
+    log = progress.MetricsLog(tmp_path / "metrics.jsonl", every=1, append=False)
+    ev = progress.Evaluator(evaluate_seed, 2, every=2, metrics_log=log, log=lambda m: None)
+    ck = progress.Checkpointer(tmp_path, every=1, keep_last=3, config={}, normalizers={}, evaluator=ev)
+    cb = progress.compose(10, 60, log, ev, ck)
+    for it in range(1, 7):
+        cb(it, _state([0, 0]), {"loss": np.array([1.0, 2.0])})
+    log.close()
+    assert [[h["step"] for h in hs] for hs in ev.history] == [[20, 40, 60], [20, 40, 60]]
+    # checkpoints every iteration; best only where an evaluation raised the seed-mean (0.3 first, 0.5 at 60)
+    assert saved == [(10, False), (20, True), (30, False), (40, False), (50, False), (60, True)]
+    rows = [json.loads(x) for x in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert [r["kind"] for r in rows].count("train") == 6 and [r["step"] for r in rows if r["kind"] == "eval"] == [20, 40, 60]
+    assert rows[0]["loss"] == [1.0, 2.0] and rows[0]["skipped_updates"] == [0, 0]
+
+
+def test_a_resumed_checkpointer_only_beats_the_restored_best(tmp_path, monkeypatch):
+    saved = []
+    monkeypatch.setattr(progress.checkpoint, "save", lambda run_dir, step, tree, **kw: saved.append(kw["is_best"]))
+    log = progress.MetricsLog(tmp_path / "m.jsonl", every=1, append=True)
+    history = [[{"success_rate": 0.8, "step": 10}]]
+    ev = progress.Evaluator(lambda st, s: {"success_rate": 0.7, "success_ci95": [0.6, 0.8]}, 1, every=1,
+                            metrics_log=log, log=lambda m: None, history=history)
+    ck = progress.Checkpointer(tmp_path, every=1, keep_last=1, config={}, normalizers={}, evaluator=ev)
+    progress.compose(10, 100, ev, ck)(2, _state([0]), {})
+    log.close()
+    assert saved == [False] and len(ev.history[0]) == 2
