@@ -23,21 +23,9 @@ from typing import Any, Mapping
 import jax
 import numpy as np
 
-from secd_jax import _io
+from secd_jax import _io, _tree
 
 FORMAT = "secd-jax-checkpoint-v1"
-
-
-def _path_str(path) -> str:
-    parts = []
-    for entry in path:
-        for attr in ("key", "name", "idx"):
-            if hasattr(entry, attr):
-                parts.append(str(getattr(entry, attr)))
-                break
-        else:
-            parts.append(str(entry))
-    return "/".join(parts)
 
 
 def flatten(tree: Any) -> dict[str, np.ndarray]:
@@ -45,14 +33,14 @@ def flatten(tree: Any) -> dict[str, np.ndarray]:
     out = {}
     for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]:
         arr = jax.random.key_data(leaf) if jax.dtypes.issubdtype(getattr(leaf, "dtype", np.float32), jax.dtypes.prng_key) else leaf
-        out[_path_str(path)] = np.asarray(arr)
+        out[_tree.path_str(path)] = np.asarray(arr)
     return out
 
 
 def unflatten(template: Any, arrays: Mapping[str, np.ndarray], *, where: str = "checkpoint") -> Any:
     """Rebuild `template`'s tree from `arrays`; every path must be present with the same shape/dtype."""
     leaves_with_path, treedef = jax.tree_util.tree_flatten_with_path(template)
-    want = [_path_str(p) for p, _ in leaves_with_path]
+    want = [_tree.path_str(p) for p, _ in leaves_with_path]
     missing = [k for k in want if k not in arrays]
     extra = sorted(set(arrays) - set(want))
     if missing or extra:

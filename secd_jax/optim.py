@@ -1,6 +1,6 @@
 """AdamW with PyTorch's exact semantics, learning-rate schedules and global-norm clipping, over pytrees.
 
-The update of one leaf at step k = 1, 2, ... (what `torch.optim.AdamW` does, BASELINES.md section 2):
+The update of one leaf at step k = 1, 2, ... (what `torch.optim.AdamW` does; Diffusion Policy trains with it):
 
     p <- p (1 - lr wd)                                   # decoupled decay, applied FIRST
     m <- b1 m + (1 - b1) g
@@ -26,6 +26,7 @@ from typing import Any, Callable, Mapping, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from secd_jax import _tree
 from secd_jax._fusion import computed_once
 from secd_jax._validate import check_float, check_int, is_traced
 
@@ -116,17 +117,10 @@ def _split(path: str) -> tuple[str, ...]:
     return tuple(k for k in path.split("/") if k)
 
 
-def _key_name(entry: Any) -> str:
-    for attr in ("key", "name", "idx"):
-        if hasattr(entry, attr):
-            return str(getattr(entry, attr))
-    return str(entry)
-
-
 def leaf_paths(tree: PyTree) -> list[tuple[str, ...]]:
     """Key path of every leaf (in `jax.tree.leaves` order) as a tuple of strings."""
     flat, _ = jax.tree_util.tree_flatten_with_path(tree)
-    return [tuple(_key_name(e) for e in path) for path, _ in flat]
+    return [_tree.key_names(path) for path, _ in flat]
 
 
 def _check_same_tree(name: str, tree: PyTree, ref_name: str, ref: PyTree) -> None:
