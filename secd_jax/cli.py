@@ -131,7 +131,7 @@ def main(argv: list[str] | None = None) -> int:
     argv = [a for a in argv if a != "--debug"]
     try:
         return _dispatch(argv)
-    except (ValueError, OSError, KeyError, RuntimeError) as exc:
+    except (ValueError, OSError, KeyError, RuntimeError, MemoryError) as exc:
         if debug:
             raise
         name = argv[0] if argv else "secd"

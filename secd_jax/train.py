@@ -12,6 +12,7 @@ of (config, key, data). The update is skipped (and counted) when the loss or any
 from __future__ import annotations
 
 import dataclasses
+import os
 from typing import Any, Callable, Mapping, NamedTuple
 
 import jax
@@ -27,7 +28,7 @@ SCHEDULES = ("cosine", "constant")
 
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
-    """Optimisation settings (defaults: SECD.md section 8 / DP's state-based runs).
+    """Optimisation settings (defaults: the SECD paper's training settings / DP's state-based runs).
 
     steps: total optimiser steps N (the cosine schedule decays to 0 at N).
     batch_size: observations per step (each gets K candidates inside the SECD loss).
@@ -194,6 +195,36 @@ def make_seeded_iteration(policy: Policy, cfg: TrainConfig, sampler: Callable) -
     return jax.jit(jax.vmap(make_iteration(policy, cfg, sampler), in_axes=(0, None)), donate_argnums=(0,))
 
 
+def device_memory_bytes(device=None) -> int | None:
+    """What one device can hold: the accelerator's allocator limit, or the host's physical memory on CPU."""
+    device = device or jax.devices()[0]
+    stats = device.memory_stats() if hasattr(device, "memory_stats") else None
+    if stats and stats.get("bytes_limit"):
+        return int(stats["bytes_limit"])
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def check_memory(compiled, cfg: TrainConfig, available: int | None = None) -> int | None:
+    """Refuse a compiled iteration whose buffers (arguments + outputs - donated + temporaries, XLA's own
+    estimate) exceed the device's memory, naming the settings that size it; returns the bytes needed.
+    Without it a huge `train.batch_size` compiles and then dies in an allocator error after minutes."""
+    stats = compiled.memory_analysis()
+    if stats is None:  # a backend without the analysis: nothing to check
+        return None
+    needed = (stats.argument_size_in_bytes + stats.output_size_in_bytes - stats.alias_size_in_bytes
+              + stats.temp_size_in_bytes)
+    available = device_memory_bytes() if available is None else available
+    if available is not None and needed > available:
+        raise MemoryError(
+            f"one training iteration needs about {needed / 2**30:.1f} GiB but the device holds "
+            f"{available / 2**30:.1f} GiB: lower train.batch_size (now {cfg.batch_size}), train.seeds "
+            f"(now {cfg.seeds}) or the network's size")
+    return needed
+
+
 def fit(
     policy: Policy,
     cfg: TrainConfig,
@@ -218,6 +249,8 @@ def fit(
     done = int(jax.device_get(state.step)[0])
     total_iters = -(-(cfg.steps if until is None else min(until, cfg.steps)) // cfg.steps_per_iter)
     first = done // cfg.steps_per_iter
+    if first < total_iters:  # compiled ahead (jit reuses it) so an impossible size fails before it runs
+        check_memory(iteration.lower(state, data).compile(), cfg)
     bar = tqdm(total=total_iters, initial=first, desc=f"train {policy.name}", unit="it", disable=not progress)
     for it in range(first, total_iters):
         state, metrics = iteration(state, data)

@@ -188,3 +188,15 @@ def test_an_extreme_outlier_in_the_data_is_named():
     # a genuinely wide but well-spread dimension is not an outlier
     x[:, 1] = rng.uniform(-100.0, 100.0, 500)
     assert experiment.outlier_dims(x) == [2]
+
+
+# ----------------------------------------------------------------------------- memory
+@pytest.mark.mjx
+@pytest.mark.slow
+def test_a_batch_too_large_for_the_machine_is_refused_before_training(tmp_path, tiny_cup_place_demos, tiny_run_args, capsys):
+    out = tmp_path / "huge"
+    args = [a for a in tiny_run_args if not a.startswith("--train.batch_size")]
+    rc, err = _run_cli(["train", f"--run.out_dir={out}", f"--task.demos={tiny_cup_place_demos}", *args,
+                        "--train.batch_size=50000000"], capsys)
+    assert rc == 1 and "GiB" in err and "train.batch_size (now 50000000)" in err, err
+    assert not list(out.glob("ckpt_*"))
