@@ -6,8 +6,8 @@
 
 Latency: median (and p90) of `--latency-iters` calls of the jitted `sample_fn` at batch 1 (each call
 blocked until ready; compile excluded). Training: median of `--train-iters` jitted trainer steps
-(`secd_jax.train.make_step`: loss -> grads -> AdamW -> EMA) at `--batch` (100: SECD.md section 8,
-the paper's simulation batch). Distillation students get a randomly initialised teacher (the timing
+(`secd_jax.train.make_step`: loss -> grads -> AdamW -> EMA) at `--batch` (100: the SECD paper's
+simulation batch). Distillation students get a randomly initialised teacher (the timing
 does not depend on its values). Prints JSON and writes benchmarks/results/baselines_<platform>.json.
 """
 
@@ -27,7 +27,7 @@ from secd_jax import train
 from secd_jax.policies import consistency, diffusion, flow, meanflow, onedp, secd
 from secd_jax.policies.base import NetworkConfig
 
-# The paper's latencies on its robot computer (SECD.md section 9 and the issue), ms per chunk.
+# The paper's latencies on its robot computer (the SECD paper's latency table), ms per chunk.
 PAPER_MS = {"dp16": 252.0, "onedp-s": 26.0, "native-drifting": 24.0, "secd": 25.0}
 
 
@@ -87,7 +87,7 @@ def main(argv=None):
     p.add_argument("--down-dims", type=int, nargs="+", default=[256, 512, 1024])
     p.add_argument("--embed-dim", type=int, default=256)
     p.add_argument("--n-groups", type=int, default=8)
-    p.add_argument("--obs-dim", type=int, default=23, help="state size per step (23: G = 46 as in BASELINES.md 1)")
+    p.add_argument("--obs-dim", type=int, default=23, help="state size per step (23: G = 46, DP's low-dim RoboMimic tasks)")
     p.add_argument("--action-dim", type=int, default=10)
     p.add_argument("--horizon", type=int, default=16)
     p.add_argument("--batch", type=int, default=100)

@@ -3,7 +3,7 @@
 XLA fuses a cheap elementwise producer into every consumer, so a scalar such as a cosine schedule
 value, Adam's bias corrections or an EMA decay is recomputed inside each of the ~100-300 per-leaf
 update fusions of a training step. At run time that costs nothing, but the HLO grows several-fold and
-XLA:CPU's compile time with it (measured on the test suite's tiny U-Net step: 16 s -> 10 s after this
+XLA:CPU's compile time with it (the test suite's tiny U-Net step compiles markedly faster with this
 and `train._all_finite`). A reduction is not duplicated, so `computed_once` routes the scalars through
 one: out_i = sum_j where(i == j, x_j, 0), which is x_i exactly (also for inf and NaN).
 """

@@ -145,7 +145,7 @@ def preset(name: str) -> ExperimentConfig:
             eval=EvalConfig(num_episodes=100),
             run=RunConfig(out_dir="runs/quickstart", eval_every=10, checkpoint_every=10, videos=2),
         )
-    if name in ("cup_place", "conveyor_cup"):  # the paper's simulation settings (SECD.md section 8)
+    if name in ("cup_place", "conveyor_cup"):  # the SECD paper's simulation settings
         return ExperimentConfig(
             task=TaskConfig(name=name, num_demos=200),
             train=TrainConfig(steps=100_000, batch_size=100, steps_per_iter=500),

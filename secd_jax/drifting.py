@@ -1,4 +1,4 @@
-"""The conditional drifting estimator (DRIFTING.md; the drifting paper's official `drift_loss`).
+"""The conditional drifting estimator (the drifting paper's official `drift_loss`).
 
 Generated samples x `[B, K, D]` drift towards their group's positives and away from the other
 generated samples (and optional negatives). Everything but the final regression is computed under
@@ -19,7 +19,7 @@ from secd_jax._validate import check_finite, check_float, check_ndim
 DEFAULT_TEMPERATURES = (0.02, 0.05, 0.2)
 _DIST_FLOOR = 1e-8  # squared-distance floor inside the sqrt
 _SCALE_FLOOR = 1e-3  # floor on S (and on sigma)
-AFFINITY_FLOOR = 1e-3  # DRIFTING.md (the official drift_loss); the paper's Algorithm 2 has none (0)
+AFFINITY_FLOOR = 1e-3  # the official drift_loss; the drifting paper's Algorithm 2 has none (0)
 _SELF_PENALTY = 100.0  # added to normalised self-distances (finite: -inf gives NaN at K = 1)
 _LAMBDA_FLOOR = 1e-8
 
@@ -149,7 +149,7 @@ def drifting_loss(
       per_timestep: apply the estimator separately at every time step h on `[B, K, Da]` and average
         (the other variant found in public policy code); the default flattens to D = H * Da.
       axis_name: mapped axis over which the global means (scale S, lambda_tau) are taken.
-      affinity_floor: lower bound on every affinity (1e-3, DRIFTING.md; 0 = the paper's Algorithm 2).
+      affinity_floor: lower bound on every affinity (1e-3 as the official drift_loss; 0 = the paper's Algorithm 2).
         With P = 1 and candidates tight compared with their distance to the positive, the floor gives
         all K candidates the same pull (mean-seeking); without it the nearest candidate is pulled most
         (mode-seeking). Measured on the bimodal toy task: see the README's notes on the method.

@@ -1,4 +1,4 @@
-"""Exponential moving average of parameters with Diffusion Policy's warm-up decay (BASELINES.md section 2).
+"""Exponential moving average of parameters with Diffusion Policy's warm-up decay (Diffusion Policy's EMAModel).
 
 The EMA parameters are the ones evaluated and checkpointed. With counter n (0 before the first update):
 

@@ -1,4 +1,4 @@
-"""Per-dimension affine normalisers for observations and actions (BASELINES.md section 2).
+"""Per-dimension affine normalisers for observations and actions (Diffusion Policy's LinearNormalizer modes).
 
 Every mode is affine, y = x * scale + offset, so `normalize` / `unnormalize` are one code path and only
 `fit` knows the mode:

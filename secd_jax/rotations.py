@@ -3,7 +3,7 @@
 Conventions:
 - Matrices R [..., 3, 3] act on column vectors (x_world = R x_body), like MuJoCo's xmat.
 - 6D [..., 6] = the first two COLUMNS of R: concat(R[:, 0], R[:, 1]) (SECD's action parameterisation,
-  SECD.md section 8). Back to R by Gram-Schmidt.
+  the paper's training settings). Back to R by Gram-Schmidt.
 - Quaternions [..., 4] are (w, x, y, z), Hamilton product, MuJoCo's convention; functions returning
   quaternions give the representative with w >= 0.
 - Axis-angle [..., 3] = unit axis * angle, angle in [0, pi].

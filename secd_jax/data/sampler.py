@@ -104,7 +104,7 @@ def to_device(
     """Upload a store (normally one split of it) and its window table.
 
     stay_keys: obs keys that do NOT shift under the temporal offset; None = the image keys (rank >= 3),
-      so images stay while proprioception and actions shift together (SECD.md section 8).
+      so images stay while proprioception and actions shift together (the SECD paper's temporal offset).
     dtype: float dtype of the state vector and actions (images keep their own dtype, e.g. uint8).
     device: a jax.Device or Sharding for jax.device_put (None = default device).
     Raises ValueError if no episode is long enough to give a window.

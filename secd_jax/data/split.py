@@ -1,7 +1,7 @@
 """Deterministic episode-level train/validation split (Diffusion Policy's get_val_mask).
 
 The split is over whole episodes, so no validation window shares a frame with a training episode.
-BASELINES.md section 2: 2% of episodes (at least 1), rng seed 42.
+Diffusion Policy's setting: 2% of episodes (at least 1), rng seed 42.
 """
 
 from __future__ import annotations

@@ -12,7 +12,7 @@ which is what `WindowTable` stores: one unclamped start and the episode bounds p
 instead of DP's padded copies. An episode has windows iff L >= horizon - pad_before - pad_after
 (8 frames for horizon 16, n_obs 2, n_action 8); shorter episodes contribute no window, as in DP.
 
-Temporal-offset augmentation (SECD.md section 8): a window may be shifted by o >= 0 frames for the
+Temporal-offset augmentation (the SECD paper's training settings): a window may be shifted by o >= 0 frames for the
 keys that shift (proprioception, actions) while the others (images) stay. `room` is the largest o for
 which s + o is still a valid window start of the same episode (room = L - horizon + pad_after - s_rel),
 so a shifted window obeys the same padding rule as an unshifted one and never leaves its episode.

@@ -1,6 +1,6 @@
 """Diffusion Policy's ConditionalUnet1D (CNN variant, global conditioning), channels-last.
 
-Architecture (BASELINES.md section 1), for down_dims (d0, d1, ..., dn):
+Architecture (Diffusion Policy's ConditionalUnet1D, CNN variant), for down_dims (d0, d1, ..., dn):
   cond = concat(step_encoder(t) [+ step_encoder2(t2)], global_cond)          [B, E + G]
   step_encoder = sinusoidal(E) -> Linear(E, 4E) -> Mish -> Linear(4E, E)
   down level l: Res(c_in, d_l), Res(d_l, d_l), push skip, Downsample (not on the last level)
@@ -17,7 +17,7 @@ Shapes: sample [B, T, Da] with T divisible by 2**(len(down_dims)-1); timestep [B
 broadcast); global_cond [B, G]; output [B, T, Da]; features [B, T, d0].
 Loading DP's PyTorch state_dict into this parameter tree (and back): `secd_jax.nn.torch_convert`.
 
-Performance notes (PERFORMANCE.md): everything is channels last, so the only reshapes are the free
+Performance notes (measured in benchmarks/): everything is channels last, so the only reshapes are the free
 ones of im2col / group norm. Each Conv1dBlock is conv -> (one two-output reduction for the group
 statistics) -> one elementwise pass (normalise + Mish + FiLM, computed in float32, written in the compute
 dtype). FiLM projections of all blocks depend only on `cond`, so they are computed before the trunk

@@ -56,7 +56,8 @@ class NetworkConfig:
     image_*: the ResNet image encoder (used only for image keys in the obs spec).
     compute_dtype: None/'float32' or 'bfloat16' (float32 params, bf16 matmuls/convs).
     conv_impl: 'xla', 'im2col' (same numbers) or 'auto': im2col on CPU, where XLA's convolutions
-      inside `lax.scan`/while loops run about 6x slower than outside them (measured), else 'xla'.
+      inside `lax.scan`/while loops run several times slower than outside them, else 'xla'
+      (benchmarks/bench_policy.py measures both).
     fuse_film, split_skip: U-Net speed switches with the same function and parameters (see UNetConfig).
     """
 

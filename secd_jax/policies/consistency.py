@@ -1,4 +1,4 @@
-"""Consistency Policy (CP, BASELINES.md 3.4): an EDM teacher and a CTM-style one-step student.
+"""Consistency Policy (CP; Prasad et al., RSS 2024): an EDM teacher and a CTM-style one-step student.
 
 EDM teacher (policy 'edm'): denoiser D(x, sigma) = c_skip x + c_out F(c_in x, c_noise, o) with
 c_skip = sd^2 / (sigma^2 + sd^2), c_out = sigma sd / sqrt(sigma^2 + sd^2), c_in = 1 / sqrt(sigma^2 + sd^2),

@@ -1,4 +1,5 @@
-"""Diffusion Policy (DP): epsilon-prediction DDPM with the squaredcos_cap_v2 schedule (BASELINES.md 3.1).
+"""Diffusion Policy (DP): epsilon-prediction DDPM with the squaredcos_cap_v2 schedule (Chi et al.,
+Diffusion Policy, RSS 2023).
 
 Training (100 train steps): t ~ U{0..99}, e ~ N(0, I), x_t = sqrt(ab_t) a + sqrt(1 - ab_t) e,
 loss = MSE(eps_hat(x_t, t, o), e); the integer t is fed to the U-Net's index embedding.

@@ -1,4 +1,4 @@
-"""Conditional flow matching (BASELINES.md 3.2): velocity-MSE training and an n-step Euler sampler.
+"""Conditional flow matching (Lipman et al., ICLR 2023): velocity-MSE training and an n-step Euler sampler.
 
 Training: t ~ U(0, 1), e ~ N(0, I), x_t = (1 - t) e + t a, loss = MSE(v(x_t, 100 t, o), a - e); the index
 embedding is fed 100 t so its frequencies see the same range as DP's integer steps 0..99.

@@ -1,4 +1,4 @@
-"""MP1: the MeanFlow average-velocity objective with a dispersive loss, one-step sampling (BASELINES.md 3.5).
+"""MP1: the MeanFlow average-velocity objective with a dispersive loss, one-step sampling.
 
 Network u(z, t, r, o): DP's U-Net with a second index embedding for r ADDED to t's (indices fed as
 100 t and 100 r). Per training example:

@@ -1,4 +1,4 @@
-"""OneDP (BASELINES.md 3.3): distil a frozen DP teacher phi into a one-step generator by score distillation.
+"""OneDP (Wang et al., 2024): distil a frozen DP teacher phi into a one-step generator by score distillation.
 
 Generator G_theta(z, o): the teacher's architecture, read as an x0-predictor at a fixed t_init = 65 with
 z as x_65:  A = (z - sqrt(1 - ab_65) eps_theta(z, 65, o)) / sqrt(ab_65)  (one network evaluation).

@@ -1,4 +1,4 @@
-"""SECD and its ablations (SECD.md sections 1, 5, 7) as one policy with variant switches.
+"""SECD and its ablations (the SECD paper's Eq. 1-12 and its ablation rows) as one policy with variant switches.
 
     variant D: learned clock, loss = drift + lambda_phi clock + lambda_Q curve   (SECD, complete)
     variant C: learned clock, drift only                                          (w/o alignment)
@@ -31,7 +31,7 @@ VARIANTS = ("A", "B", "C", "D")
 
 @dataclasses.dataclass(frozen=True)
 class SECDConfig:
-    """SECD hyper-parameters (defaults: the paper's simulation settings, SECD.md section 8).
+    """SECD hyper-parameters (defaults: the paper's simulation settings).
 
     variant: 'A' | 'B' | 'C' | 'D' (see the module docstring).
     horizon: H, commands per chunk (divisible by 2**(levels-1) = 4 for the default U-Net).
@@ -43,7 +43,7 @@ class SECDConfig:
     num_curve_samples: J (None = H).
     temperatures: drifting kernel temperatures.
     per_timestep_drift: the per-time-step drifting variant instead of the flattened one.
-    affinity_floor: the drifting estimator's affinity floor (1e-3 as DRIFTING.md; 0 = the paper's
+    affinity_floor: the drifting estimator's affinity floor (1e-3 as the drifting paper's official drift_loss; 0 = its
       Algorithm 2). On the bimodal toy task the floor made SECD mean-seeking and 0 mode-seeking
       (one mode per run); see the README's notes on the method.
     curve_head_init: 'zero' (the paper: the initial curve is 0 for every latent) or 'default' (PyTorch's
