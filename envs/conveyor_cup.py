@@ -52,7 +52,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from envs import assets, gripper
+from envs import assets, gripper, physics
 from envs.base import Env, GripperTaskConfig, State, as_raw_key, nan_guard
 from secd_jax import _validate as V
 
@@ -162,14 +162,12 @@ class ConveyorCup(Env):
         cfg, info = self.config, state.info
         lo, hi = jnp.array(cfg.workspace_lo), jnp.array(cfg.workspace_hi)
         target, sp = gripper.action_to_ctrl(info["ctrl"], info["setpoint"], action, cfg.action_scale, lo, hi)
-        prev, n_sub = info["ctrl"], cfg.n_substeps
 
-        def substep(data, i):
-            data = data.replace(ctrl=gripper.interpolated_ctrl(prev, target, i, n_sub))
-            data = data.replace(xfrc_applied=self._cup_forces(data.qpos, data.qvel))
-            return mjx.step(self.mjx_model, data), None
+        def belt_forces(data):  # every substep, from that substep's state
+            return data.replace(xfrc_applied=self._cup_forces(data.qpos, data.qvel))
 
-        data, _ = jax.lax.scan(substep, state.data, jnp.arange(n_sub, dtype=jnp.float32))
+        data = physics.substep_ramp(self.mjx_model, state.data, info["ctrl"], target, cfg.n_substeps,
+                                    before_step=belt_forces)
         qpos, qvel = data.qpos, data.qvel
         delivered, failed = self._task_flags(qpos, qvel, info)
         success = jnp.all(delivered | ~info["active"])

@@ -34,7 +34,7 @@ import jax.numpy as jnp
 import mujoco
 from mujoco import mjx
 
-from envs import assets, gripper
+from envs import assets, gripper, physics
 from envs.base import Env, GripperTaskConfig, State, as_raw_key, nan_guard
 from secd_jax import _validate as V
 
@@ -113,13 +113,7 @@ class CupPlace(Env):
         cfg, info = self.config, state.info
         lo, hi = jnp.array(cfg.workspace_lo), jnp.array(cfg.workspace_hi)
         target, sp = gripper.action_to_ctrl(info["ctrl"], info["setpoint"], action, cfg.action_scale, lo, hi)
-        prev, n_sub = info["ctrl"], cfg.n_substeps
-
-        def substep(data, i):
-            data = data.replace(ctrl=gripper.interpolated_ctrl(prev, target, i, n_sub))
-            return mjx.step(self.mjx_model, data), None
-
-        data, _ = jax.lax.scan(substep, state.data, jnp.arange(n_sub, dtype=jnp.float32))
+        data = physics.substep_ramp(self.mjx_model, state.data, info["ctrl"], target, cfg.n_substeps)
         qpos, qvel, goal = data.qpos, data.qvel, info["goal"]
         success = info["success"] | self.placed(qpos, qvel, goal)
         step = info["step"] + 1

@@ -115,7 +115,8 @@ def delta_action(setpoint: jax.Array, action: jax.Array, scale: float) -> jax.Ar
 
 
 def interpolated_ctrl(prev_ctrl: jax.Array, target: jax.Array, i: jax.Array, n: int) -> jax.Array:
-    """Set-point for substep i of n: a linear ramp (a step change shakes a held cup loose)."""
+    """Set-point for substep i of n: a linear ramp (a step change shakes a held cup loose). Applied by
+    `envs.physics.substep_ramp`, the substep loop of every env."""
     return prev_ctrl + (target - prev_ctrl) * ((i + 1.0) / n)
 
 
