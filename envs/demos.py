@@ -1,4 +1,4 @@
-"""Batched demonstration generation with the scripted experts, and RoboMimic-layout HDF5 files.
+"""Batched demonstration generation with the scripted experts, written as RoboMimic-layout HDF5 files.
 
     secd-demos --task conveyor_cup --episodes 200 --out data/conveyor.hdf5 [--batch 256] [--seed 0]
                [--noise 1.0] [--set belt_speed=0.2 --set pair_prob=1.0]
@@ -18,7 +18,9 @@ one after its first success step, and writes them in the RoboMimic layout:
       dones     [T]         done after step t (1 at the last step of a trimmed successful episode)
 
 A file is written to `<out>.tmp-<pid>` and renamed into place after `complete` is set, so an interrupted
-run never leaves a file that looks complete; `read_demos` raises `IncompleteDemoFileError` on a
+run never leaves a file that looks complete. This module only writes: the one reader is
+`secd_jax.data.episodes.read_robomimic_hdf5` (demo by demo, with states/rewards/dones) and
+`from_robomimic_hdf5` (an EpisodeStore for training); they raise `IncompleteDemoFileError` on a
 truncated file or one whose `complete` flag is false (files from RoboMimic itself carry no such flag
 and are accepted after a structural check).
 """
@@ -36,10 +38,6 @@ import h5py
 import numpy as np
 
 from secd_jax import _io, _validate as V
-
-
-class IncompleteDemoFileError(ValueError):
-    """The demo file is truncated, was interrupted while being written, or is internally inconsistent."""
 
 
 # ----------------------------------------------------------------------------------------- writing
@@ -91,56 +89,6 @@ def write_demos(path: str, episodes: list[dict], meta: dict) -> None:
             os.remove(tmp)
 
 
-# ----------------------------------------------------------------------------------------- reading
-def _demo_names(grp) -> list[str]:
-    names = [k for k in grp.keys() if k.startswith("demo_")]
-    return sorted(names, key=lambda s: int(s.split("_")[1]))
-
-
-def read_demos(path: str, obs_keys: tuple[str, ...] | None = None) -> dict:
-    """Read a demo file -> {"env_args": dict, "demos": [{obs: {key: [T, size]}, actions, states,
-    rewards, dones}]}. Raises IncompleteDemoFileError with the reason on a truncated/incomplete file."""
-    path = os.fspath(path)
-    if not os.path.exists(path):
-        raise FileNotFoundError(f"demo file not found: {path}")
-    try:
-        f = h5py.File(path, "r")
-    except OSError as err:
-        raise IncompleteDemoFileError(f"{path}: not a readable HDF5 file (truncated or corrupt?): {err}") from None
-    with f:
-        if "data" not in f:
-            raise IncompleteDemoFileError(f"{path}: no 'data' group (not a RoboMimic-layout demo file)")
-        grp = f["data"]
-        if "complete" in grp.attrs and not bool(grp.attrs["complete"]):
-            raise IncompleteDemoFileError(f"{path}: the writer did not finish (data.attrs['complete'] is False)")
-        meta = json.loads(grp.attrs["env_args"]) if "env_args" in grp.attrs else {}
-        demos, total = [], 0
-        try:
-            for name in _demo_names(grp):
-                d = grp[name]
-                T = int(d.attrs["num_samples"])
-                keys = list(d["obs"].keys()) if obs_keys is None else list(obs_keys)
-                ep = {
-                    "obs": {k: d["obs"][k][()] for k in keys},
-                    "actions": d["actions"][()],
-                    "states": d["states"][()] if "states" in d else None,
-                    "rewards": d["rewards"][()],
-                    "dones": d["dones"][()],
-                }
-                for k, v in [("actions", ep["actions"]), ("rewards", ep["rewards"]), ("dones", ep["dones"])] + [
-                    (f"obs/{k}", v) for k, v in ep["obs"].items()
-                ]:
-                    if v.shape[0] != T:
-                        raise IncompleteDemoFileError(f"{path}: {name}/{k} has {v.shape[0]} rows, num_samples says {T}")
-                demos.append(ep)
-                total += T
-        except (OSError, KeyError) as err:
-            raise IncompleteDemoFileError(f"{path}: damaged demo group ({err})") from None
-        if "total" in grp.attrs and int(grp.attrs["total"]) != total:
-            raise IncompleteDemoFileError(f"{path}: data.attrs['total'] = {int(grp.attrs['total'])} but demos hold {total}")
-    return {"env_args": meta, "demos": demos}
-
-
 # -------------------------------------------------------------------------------------- generation
 def _episodes_from_batch(env, traj: dict, keep_failures: bool = False, post_success_steps: int = 0) -> Iterator[dict]:
     """traj arrays [B, T, ...] (numpy) -> successful episodes trimmed `post_success_steps` control steps
@@ -154,7 +102,9 @@ def _episodes_from_batch(env, traj: dict, keep_failures: bool = False, post_succ
         else:
             continue
         states = np.concatenate([traj["qpos"][b, :T], traj["qvel"][b, :T], traj["mocap_pos"][b, :T]], -1)
-        dones = traj["done"][b, :T].astype(np.int64)
+        # RoboMimic's convention: 1 on the demo's last row only. The env's own done is 1 from the first
+        # success on, which would mark every kept post-success step as an episode end.
+        dones = np.zeros(T, np.int64)
         dones[-1] = 1
         yield {
             "obs": env.split_obs(traj["obs"][b, :T]),

@@ -97,9 +97,9 @@ def env_from_args(meta: dict):
 
 def render_demo(path: str, episode: int, **kw) -> tuple[np.ndarray, float]:
     """Frames of episode `episode` of a demo file, and its control rate (fps for the video)."""
-    from envs.demos import read_demos
+    from secd_jax.data.episodes import read_robomimic_hdf5
 
-    f = read_demos(path)
+    f = read_robomimic_hdf5(path)
     if not 0 <= episode < len(f["demos"]):
         raise ValueError(f"episode must lie in [0, {len(f['demos']) - 1}]; got {episode}")
     meta = f["env_args"]

@@ -303,9 +303,10 @@ def replay_demos(env, demos_path, *, episodes: int = 8, tol: float = 1e-3) -> di
     import jax
     import jax.numpy as jnp
 
-    from envs import base, demos
+    from envs import base
+    from secd_jax.data.episodes import read_robomimic_hdf5
 
-    f = demos.read_demos(str(demos_path))
+    f = read_robomimic_hdf5(str(demos_path))
     eps = f["demos"][:episodes]
     if not eps:
         raise ValueError(f"{demos_path} holds no demos")
@@ -447,12 +448,12 @@ def data_consistency(env, demos_path, obs_keys: Sequence[str], *, dataset_obs_ke
     import jax
     import jax.numpy as jnp
 
-    from envs import demos
     from secd_jax import data as data_lib, experiment, normalizer
+    from secd_jax.data.episodes import read_robomimic_hdf5
 
     obs_keys = tuple(obs_keys)
     ds_keys = tuple(obs_keys if dataset_obs_keys is None else dataset_obs_keys)
-    f = demos.read_demos(str(demos_path))
+    f = read_robomimic_hdf5(str(demos_path))
     meta, eps = f["env_args"], f["demos"][:episodes]
     slices = env.obs_slices()
     mismatches: list[str] = []

@@ -8,7 +8,8 @@ import h5py
 import numpy as np
 import pytest
 
-from secd_jax.data.episodes import DatasetConfig, EpisodeStore, from_robomimic_hdf5, from_zarr, load_dataset
+from secd_jax.data.episodes import (DatasetConfig, EpisodeStore, IncompleteDemoFileError, from_robomimic_hdf5,
+                                    from_zarr, load_dataset, read_robomimic_hdf5)
 from secd_jax.data.split import split_store
 
 KEYS = {"object": 5, "robot0_eef_pos": 3, "robot0_gripper_qpos": 2}
@@ -135,6 +136,69 @@ def test_robomimic_empty_and_foreign_files(tmp_path):
     assert from_robomimic_hdf5(complete, ["object"]).num_episodes == 1
     with pytest.raises(FileNotFoundError):
         from_robomimic_hdf5(tmp_path / "missing.hdf5", ["object"])
+
+
+def test_read_robomimic_hdf5_demo_by_demo(tmp_path):
+    """The one reader: every obs key by default, the extras per demo, env_args parsed, names in index
+    order; `states` is optional, `rewards`/`dones` are not; from_robomimic_hdf5 reads the same arrays."""
+    path = tmp_path / "d.hdf5"
+    content = write_robomimic(path, [4, 6, 3], order=[2, 0, 1])
+    f = read_robomimic_hdf5(path)
+    assert f["names"] == ["demo_0", "demo_1", "demo_2"] and len(f["demos"]) == 3
+    assert f["env_args"]["env_name"] == "Lift" and f["metadata"]["env_args"] == f["env_args"]
+    assert f["metadata"]["total"] == 13 and f["metadata"]["filter_keys"] == ["train"]
+    store = from_robomimic_hdf5(path, ["object"])
+    for i, ep in enumerate(f["demos"]):
+        obs, actions = content[i]
+        assert set(ep["obs"]) == set(KEYS)
+        np.testing.assert_array_equal(ep["actions"], actions)
+        np.testing.assert_array_equal(ep["obs"]["object"], obs["object"])
+        np.testing.assert_array_equal(store.episode(i)["obs"]["object"], ep["obs"]["object"])
+        assert ep["states"].shape == (len(actions), 7) and ep["rewards"].shape == ep["dones"].shape == (len(actions),)
+    sub = read_robomimic_hdf5(path, ["object"], max_episodes=2, extras=())
+    assert list(sub["demos"][0]) == ["obs", "actions"] and list(sub["demos"][0]["obs"]) == ["object"]
+    assert sub["names"] == ["demo_0", "demo_1"]
+    with h5py.File(path, "r+") as h:
+        del h["data/demo_1/states"]
+    assert read_robomimic_hdf5(path)["demos"][1]["states"] is None
+    with h5py.File(path, "r+") as h:
+        del h["data/demo_2/rewards"]
+    with pytest.raises(IncompleteDemoFileError, match=r"demo_2 has no 'rewards' dataset"):
+        read_robomimic_hdf5(path)
+    assert from_robomimic_hdf5(path, ["object"]).num_episodes == 3  # training needs no rewards
+
+
+@pytest.mark.parametrize(
+    "mutate, match",
+    [
+        (lambda f: f["data"].attrs.__setitem__("complete", False), "did not finish"),
+        (lambda f: f["data/demo_0"].attrs.__setitem__("num_samples", 1), "num_samples = 1"),
+        (lambda f: f["data"].attrs.__setitem__("total", 3), "total = 3"),
+        (lambda f: (f["data/demo_1"].__delitem__("dones"), f["data/demo_1"].create_dataset("dones", data=np.zeros(2))),
+         r"demo_1/dones has shape \[2\] but actions has 5 steps"),
+    ],
+    ids=["unfinished", "num_samples", "total", "short_extra"],
+)
+def test_incomplete_files_raise_incomplete_demo_file_error(tmp_path, mutate, match):
+    path = tmp_path / "bad.hdf5"
+    write_robomimic(path, [4, 5, 7])
+    with h5py.File(path, "r+") as f:
+        mutate(f)
+    with pytest.raises(IncompleteDemoFileError, match=match):
+        read_robomimic_hdf5(path)
+
+
+def test_truncated_file_raises_incomplete_demo_file_error(tmp_path):
+    path = tmp_path / "d.hdf5"
+    write_robomimic(path, [40, 50, 70])
+    data = path.read_bytes()
+    for cut in (len(data) // 2, 0):
+        short = tmp_path / f"cut{cut}.hdf5"
+        short.write_bytes(data[:cut])
+        with pytest.raises(IncompleteDemoFileError, match="truncated"):
+            read_robomimic_hdf5(short)
+        with pytest.raises(IncompleteDemoFileError, match="truncated"):
+            from_robomimic_hdf5(short, ["object"])
 
 
 def test_episode_store_validation_and_selection():

@@ -22,6 +22,7 @@ import pytest
 import envs
 from envs import assets, demos
 from secd_jax import checkpoint, config as config_lib, data as data_lib, diagnose, experiment, normalizer, train
+from secd_jax.data.episodes import read_robomimic_hdf5
 from secd_jax.evaluate import EvalConfig
 from secd_jax.stats import wilson_interval
 from secd_jax.policies.base import NetworkConfig
@@ -235,7 +236,7 @@ def test_restore_reset_state_rebuilds_the_reset_state_from_its_row(name):
 @pytest.fixture(scope="module")
 def cup_demos(tiny_cup_place_demos):
     """(env, path, episodes) of conftest's 4 Cup Place demonstrations (batch 4, seed 0)."""
-    return envs.make("cup_place"), tiny_cup_place_demos, demos.read_demos(str(tiny_cup_place_demos))["demos"]
+    return envs.make("cup_place"), tiny_cup_place_demos, read_robomimic_hdf5(str(tiny_cup_place_demos))["demos"]
 
 
 def _tiny_cfg(demos_path=None):
@@ -260,7 +261,7 @@ def test_replay_reproduces_demos_and_catches_scaled_actions(cup_demos, tmp_path)
     bad = [dict(e) for e in eps]
     bad[3]["actions"] = np.asarray(eps[3]["actions"]).copy()
     bad[3]["actions"][:, :3] *= 0.5
-    f = demos.read_demos(str(path))
+    f = read_robomimic_hdf5(str(path))
     bad_path = tmp_path / "scaled.hdf5"
     demos.write_demos(str(bad_path), bad, f["env_args"])
     out = diagnose.replay_demos(env, bad_path, episodes=4)

@@ -12,6 +12,7 @@ import pytest
 
 import envs
 from envs import demos
+from secd_jax.data.episodes import IncompleteDemoFileError, read_robomimic_hdf5
 
 pytestmark = [pytest.mark.mjx, pytest.mark.slow]
 
@@ -30,7 +31,7 @@ def test_generate_and_round_trip(cup_place_demos):
     env, eps, stats, path = cup_place_demos
     assert len(eps) == 3 and stats["success_rate"] >= 0.9
     assert not [p for p in os.listdir(path.parent) if ".tmp-" in p]
-    f = demos.read_demos(path)
+    f = read_robomimic_hdf5(path)
     meta = f["env_args"]
     assert meta["env_name"] == "cup_place" and meta["obs_keys"] == list(env.obs_keys)
     assert meta["env_kwargs"]["episode_length"] == env.config.episode_length
@@ -52,7 +53,7 @@ def test_generate_and_round_trip(cup_place_demos):
         assert int(h["data/demo_0"].attrs["num_samples"]) == len(eps[0]["actions"])
         json.loads(h["data"].attrs["env_args"])
     # chosen keys only
-    sub = demos.read_demos(path, obs_keys=("tcp_pos", "goal_pos"))
+    sub = read_robomimic_hdf5(path, obs_keys=("tcp_pos", "goal_pos"))
     assert set(sub["demos"][0]["obs"]) == {"tcp_pos", "goal_pos"}
 
 
@@ -61,22 +62,22 @@ def test_truncated_and_incomplete_files_are_detected(cup_place_demos, tmp_path):
     cut = tmp_path / "cut.hdf5"
     data = path.read_bytes()
     cut.write_bytes(data[: len(data) // 2])
-    with pytest.raises(demos.IncompleteDemoFileError, match="truncated"):
-        demos.read_demos(cut)
+    with pytest.raises(IncompleteDemoFileError, match="truncated"):
+        read_robomimic_hdf5(cut)
     # a writer killed before its last line: complete stays False
     unfinished = tmp_path / "unfinished.hdf5"
     shutil.copy(path, unfinished)
     with h5py.File(unfinished, "a") as h:
         h["data"].attrs["complete"] = False
-    with pytest.raises(demos.IncompleteDemoFileError, match="did not finish"):
-        demos.read_demos(unfinished)
+    with pytest.raises(IncompleteDemoFileError, match="did not finish"):
+        read_robomimic_hdf5(unfinished)
     # inconsistent sample counts
     bad = tmp_path / "bad.hdf5"
     shutil.copy(path, bad)
     with h5py.File(bad, "a") as h:
         h["data/demo_0"].attrs["num_samples"] = 1
-    with pytest.raises(demos.IncompleteDemoFileError, match="num_samples"):
-        demos.read_demos(bad)
+    with pytest.raises(IncompleteDemoFileError, match="num_samples"):
+        read_robomimic_hdf5(bad)
     # a write that fails midway leaves neither the target nor a temp file behind
     target = tmp_path / "never.hdf5"
     broken = [dict(eps[0]), {"obs": {}, "actions": None, "states": None, "rewards": None, "dones": None}]
@@ -110,7 +111,7 @@ def test_episodes_keep_post_success_steps_up_to_the_time_limit(post, want):
             "action": np.zeros((B, T, 10)), "reward": succ.astype(np.float32)}
     eps = list(demos._episodes_from_batch(Stub(), traj, post_success_steps=post))
     assert [len(e["actions"]) for e in eps] == want
-    assert all(e["dones"][-1] == 1 for e in eps)
+    assert all(e["dones"][-1] == 1 and e["dones"][:-1].sum() == 0 for e in eps)  # not 1 after the success
 
 
 @pytest.mark.parametrize("argv,want", [([], None), (["--post-success", "0"], 0), (["--post-success", "4"], 4)])

@@ -11,6 +11,11 @@ Observation keys come in two kinds, told apart by rank:
   loader does;
 - array keys ([N, ...] of rank >= 3, i.e. images [N, H, W, C]) are kept apart for an image encoder.
 
+`read_robomimic_hdf5` is the one reader of the RoboMimic HDF5 layout (`envs.demos` writes it): it
+returns the demos one by one with their `states`/`rewards`/`dones` (replay, rendering, diagnosis), and
+`from_robomimic_hdf5` concatenates its output into an EpisodeStore (training). A truncated, unfinished
+or internally inconsistent file raises `IncompleteDemoFileError` (a ValueError).
+
 Everything here runs once on the host; `secd_jax.data.sampler` moves a store to the device.
 """
 
@@ -25,11 +30,19 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 # Attributes a writer may set to False while a file is being written (envs/demos.py sets `complete`
-# on every demo group, False until its last write); a file that still says False was never finished
-# and must not be trained on.
+# on the `data` group, False until its last write); a file that still says False was never finished
+# and must not be trained on. Files from RoboMimic itself carry none and are accepted after the
+# structural checks.
 _COMPLETION_ATTRS = ("secd_complete", "complete", "completed")
 
 _DEMO_RE = re.compile(r"^demo_(\d+)$")
+
+# Per-step datasets of a demo group besides obs/<key> and the actions (RoboMimic's layout).
+DEMO_EXTRAS = ("states", "rewards", "dones")
+
+
+class IncompleteDemoFileError(ValueError):
+    """The demo file is truncated, was interrupted while being written, or is internally inconsistent."""
 
 
 def _readonly(x: np.ndarray) -> np.ndarray:
@@ -211,8 +224,9 @@ def _check_complete(attrs: Mapping[str, Any], where: str, path: Any) -> None:
             if isinstance(value, str):
                 value = value.strip().lower() in ("1", "true", "yes")
             if not bool(np.asarray(value).item()):
-                raise ValueError(f"{path} is incomplete: attribute {where}{name} is False, so its writer did "
-                                 "not finish (interrupted run?); regenerate the file before training on it")
+                raise IncompleteDemoFileError(f"{path} is incomplete: attribute {where}{name} is False, so its writer "
+                                              "did not finish (interrupted run?); regenerate the file before training "
+                                              "on it")
 
 
 def _attr_to_python(value: Any) -> Any:
@@ -225,40 +239,57 @@ def _attr_to_python(value: Any) -> Any:
     return value
 
 
-def from_robomimic_hdf5(
+def read_robomimic_hdf5(
     path: str | pathlib.Path,
-    obs_keys: Sequence[str],
+    obs_keys: Sequence[str] | None = None,
+    *,
     action_key: str = "actions",
     max_episodes: int | None = None,
-) -> EpisodeStore:
-    """Read a RoboMimic-layout HDF5 file into an EpisodeStore.
+    extras: Sequence[str] = DEMO_EXTRAS,
+    optional: Sequence[str] = ("states",),
+) -> dict[str, Any]:
+    """Read a RoboMimic-layout HDF5 file demo by demo.
 
-    Layout: `data/demo_<i>/obs/<key>` [T, ...], `data/demo_<i>/<action_key>` [T, Da] (plus `states`,
-    `rewards`, `dones`, which are not needed for training), attribute `num_samples` = T per demo, and
-    `data` attributes `total` (sum of T) and `env_args` (JSON). Demos are taken in the order of their
-    integer index (demo_9 before demo_10), the first `max_episodes` of them if given. `obs_keys` picks
-    the observation keys; the state vector concatenates the low-dim ones in this order.
+    Layout: `data/demo_<i>/obs/<key>` [T, ...], `data/demo_<i>/<action_key>` [T, Da], the per-step
+    `extras` (`states` [T, S], `rewards` [T], `dones` [T]), attribute `num_samples` = T per demo, and
+    `data` attributes `total` (sum of T), `env_args` (JSON) and, from `envs.demos.write_demos`,
+    `complete` (set True by the writer's last write). Demos are taken in the order of their integer
+    index (demo_9 before demo_10), the first `max_episodes` of them if given.
 
-    Raises ValueError for a file marked incomplete (`secd_complete`/`complete` attribute False), an
-    empty file, missing keys (listing the available ones), length mismatches and NaN/inf data.
+    obs_keys: the observation keys to read (None: every key of each demo's obs group).
+    extras: per-step datasets read besides obs and actions; one missing from a demo raises
+      IncompleteDemoFileError unless it is listed in `optional` (then its entry is None).
+
+    Returns {"env_args": dict (the parsed `env_args` attribute, {} without one), "metadata": dict
+    (format, path, action_key, num_demos_in_file, every `data` attribute, filter_keys), "names":
+    ["demo_<i>", ...], "demos": [{"obs": {key: [T, ...]}, "actions": [T, Da], <extra>: [T, ...] | None}]}
+    ("actions" holds the `action_key` dataset).
+
+    Raises FileNotFoundError for a missing file; IncompleteDemoFileError (a ValueError) for a file
+    that is not readable HDF5 (truncated), marked unfinished (`secd_complete`/`complete` attribute
+    False), damaged, or inconsistent (num_samples / total / per-step lengths disagree); ValueError for
+    an empty file and for missing obs or action keys (listing the available ones).
     """
     import h5py
 
     path = pathlib.Path(path)
     if not path.exists():
         raise FileNotFoundError(f"RoboMimic HDF5 file not found: {path}")
-    obs_keys = _check_keys_arg(obs_keys)
+    if obs_keys is not None:
+        obs_keys = _check_keys_arg(obs_keys)
     if max_episodes is not None and (isinstance(max_episodes, bool) or not isinstance(max_episodes, (int, np.integer))
                                      or max_episodes < 1):
         raise ValueError(f"max_episodes must be None or an integer >= 1; got {max_episodes!r}")
     try:
         f = h5py.File(path, "r")
     except OSError as err:  # empty, truncated or not HDF5 at all: h5py's message names no file
-        raise ValueError(f"{path}: not a readable HDF5 file (empty, truncated or another format?): {err}") from None
+        raise IncompleteDemoFileError(f"{path}: not a readable HDF5 file (empty, truncated or another format?): "
+                                      f"{err}") from None
     with f:
         _check_complete(f.attrs, "/", path)
         if "data" not in f:
-            raise ValueError(f"{path} has no 'data' group (not a RoboMimic-layout file); top-level keys: {sorted(f.keys())}")
+            raise IncompleteDemoFileError(f"{path} has no 'data' group (not a RoboMimic-layout file); top-level "
+                                          f"keys: {sorted(f.keys())}")
         data = f["data"]
         _check_complete(data.attrs, "data/", path)
         demos = sorted(((int(m.group(1)), k) for k in data.keys() if (m := _DEMO_RE.match(k))))
@@ -267,38 +298,18 @@ def from_robomimic_hdf5(
         reading_all = max_episodes is None or max_episodes >= len(demos)
         if max_episodes is not None:
             demos = demos[:max_episodes]
-        obs_parts: dict[str, list[np.ndarray]] = {k: [] for k in obs_keys}
-        act_parts, lengths, names = [], [], []
+        episodes, names = [], []
         for _, name in demos:
-            demo = data[name]
-            if action_key not in demo:
-                raise ValueError(f"{path}: data/{name} has no action dataset {action_key!r}; available: "
-                                 f"{sorted(k for k in demo.keys() if k != 'obs')}")
-            actions = np.asarray(demo[action_key][()])
-            t = actions.shape[0] if actions.ndim else 0
-            if "num_samples" in demo.attrs and int(demo.attrs["num_samples"]) != t:
-                raise ValueError(f"{path}: data/{name} attribute num_samples = {int(demo.attrs['num_samples'])} but "
-                                 f"{action_key} has {t} steps (truncated or inconsistent file)")
-            if t == 0:
-                raise ValueError(f"{path}: data/{name}/{action_key} is empty (a demo needs at least one step)")
-            if "obs" not in demo:
-                raise ValueError(f"{path}: data/{name} has no 'obs' group; it holds {sorted(demo.keys())}")
-            obs_group = demo["obs"]
-            for k in obs_keys:
-                if k not in obs_group:
-                    raise ValueError(f"{path}: data/{name}/obs has no key {k!r}; available obs keys: "
-                                     f"{sorted(obs_group.keys())}")
-                v = np.asarray(obs_group[k][()])
-                if v.ndim == 0 or v.shape[0] != t:
-                    raise ValueError(f"{path}: data/{name}/obs/{k} has shape {list(v.shape)} but {action_key} has "
-                                     f"{t} steps; obs and actions must have the same length")
-                obs_parts[k].append(v)
-            act_parts.append(actions)
-            lengths.append(t)
+            try:
+                episodes.append(_read_demo(data[name], name, path, obs_keys, action_key, extras, optional))
+            except (OSError, KeyError) as err:  # h5py: a dataset cut off by truncation, a dangling link
+                raise IncompleteDemoFileError(f"{path}: damaged demo group data/{name} (truncated file?): "
+                                              f"{err}") from None
             names.append(name)
-        if reading_all and "total" in data.attrs and int(data.attrs["total"]) != sum(lengths):
-            raise ValueError(f"{path}: data attribute total = {int(data.attrs['total'])} but the demos hold "
-                             f"{sum(lengths)} steps (truncated or inconsistent file)")
+        total = sum(len(ep["actions"]) for ep in episodes)
+        if reading_all and "total" in data.attrs and int(data.attrs["total"]) != total:
+            raise IncompleteDemoFileError(f"{path}: data attribute total = {int(data.attrs['total'])} but the demos "
+                                          f"hold {total} steps (truncated or inconsistent file)")
         meta: dict[str, Any] = {"format": "robomimic_hdf5", "path": str(path), "action_key": action_key,
                                 "num_demos_in_file": len(list(k for k in data.keys() if _DEMO_RE.match(k)))}
         for attr in data.attrs:
@@ -311,19 +322,83 @@ def from_robomimic_hdf5(
             meta[attr] = value
         if "mask" in f:
             meta["filter_keys"] = sorted(f["mask"].keys())
-    shapes = {k: {p.shape[1:] for p in parts} for k, parts in obs_parts.items()}
-    for k, s in shapes.items():
-        if len(s) > 1:
-            raise ValueError(f"{path}: obs key {k!r} has different per-step shapes across demos: {sorted(s)}")
-    if len({a.shape[1:] for a in act_parts}) > 1:
+    env_args = meta.get("env_args")
+    return {"env_args": env_args if isinstance(env_args, dict) else {}, "metadata": meta, "names": names,
+            "demos": episodes}
+
+
+def _read_demo(demo, name: str, path, obs_keys, action_key: str, extras, optional) -> dict[str, Any]:
+    """One demo group -> {"obs", "actions", *extras}, every per-step array checked to have T rows."""
+    if action_key not in demo:
+        raise ValueError(f"{path}: data/{name} has no action dataset {action_key!r}; available: "
+                         f"{sorted(k for k in demo.keys() if k != 'obs')}")
+    actions = np.asarray(demo[action_key][()])
+    t = actions.shape[0] if actions.ndim else 0
+    if "num_samples" in demo.attrs and int(demo.attrs["num_samples"]) != t:
+        raise IncompleteDemoFileError(f"{path}: data/{name} attribute num_samples = {int(demo.attrs['num_samples'])} "
+                                      f"but {action_key} has {t} steps (truncated or inconsistent file)")
+    if t == 0:
+        raise ValueError(f"{path}: data/{name}/{action_key} is empty (a demo needs at least one step)")
+    if "obs" not in demo:
+        raise ValueError(f"{path}: data/{name} has no 'obs' group; it holds {sorted(demo.keys())}")
+    obs_group = demo["obs"]
+    obs = {}
+    for k in (list(obs_group.keys()) if obs_keys is None else obs_keys):
+        if k not in obs_group:
+            raise ValueError(f"{path}: data/{name}/obs has no key {k!r}; available obs keys: "
+                             f"{sorted(obs_group.keys())}")
+        v = np.asarray(obs_group[k][()])
+        if v.ndim == 0 or v.shape[0] != t:
+            raise IncompleteDemoFileError(f"{path}: data/{name}/obs/{k} has shape {list(v.shape)} but {action_key} "
+                                          f"has {t} steps; obs and actions must have the same length")
+        obs[k] = v
+    ep: dict[str, Any] = {"obs": obs, "actions": actions}
+    for k in extras:
+        if k not in demo:
+            if k in optional:
+                ep[k] = None
+                continue
+            raise IncompleteDemoFileError(f"{path}: data/{name} has no {k!r} dataset; it holds {sorted(demo.keys())}")
+        v = np.asarray(demo[k][()])
+        if v.ndim == 0 or v.shape[0] != t:
+            raise IncompleteDemoFileError(f"{path}: data/{name}/{k} has shape {list(v.shape)} but {action_key} has "
+                                          f"{t} steps (truncated or inconsistent file)")
+        ep[k] = v
+    return ep
+
+
+def from_robomimic_hdf5(
+    path: str | pathlib.Path,
+    obs_keys: Sequence[str],
+    action_key: str = "actions",
+    max_episodes: int | None = None,
+) -> EpisodeStore:
+    """Read a RoboMimic-layout HDF5 file (`read_robomimic_hdf5`) into an EpisodeStore.
+
+    Only `obs_keys` and the `action_key` dataset are read (`states`, `rewards`, `dones` are not needed
+    for training); the state vector concatenates the low-dim obs keys in `obs_keys` order. The
+    store's metadata is the reader's (format, path, env_args, total, filter_keys, ...).
+
+    Raises what `read_robomimic_hdf5` raises (IncompleteDemoFileError for a file marked incomplete,
+    truncated or inconsistent; ValueError for an empty file and missing keys), and ValueError for
+    per-step shapes that differ across demos and NaN/inf data.
+    """
+    obs_keys = _check_keys_arg(obs_keys)
+    f = read_robomimic_hdf5(path, obs_keys, action_key=action_key, max_episodes=max_episodes, extras=())
+    path, eps = f["metadata"]["path"], f["demos"]
+    for k in obs_keys:
+        shapes = {ep["obs"][k].shape[1:] for ep in eps}
+        if len(shapes) > 1:
+            raise ValueError(f"{path}: obs key {k!r} has different per-step shapes across demos: {sorted(shapes)}")
+    if len({ep["actions"].shape[1:] for ep in eps}) > 1:
         raise ValueError(f"{path}: {action_key} has different per-step shapes across demos")
     return EpisodeStore(
-        obs={k: np.concatenate(v, axis=0) for k, v in obs_parts.items()},
-        actions=np.concatenate(act_parts, axis=0),
-        episode_ends=np.cumsum(lengths),
+        obs={k: np.concatenate([ep["obs"][k] for ep in eps], axis=0) for k in obs_keys},
+        actions=np.concatenate([ep["actions"] for ep in eps], axis=0),
+        episode_ends=np.cumsum([len(ep["actions"]) for ep in eps]),
         obs_keys=obs_keys,
-        episode_names=tuple(names),
-        metadata=meta,
+        episode_names=tuple(f["names"]),
+        metadata=f["metadata"],
     )
 
 
