@@ -1,6 +1,7 @@
 """Declarative experiment grids: a spec -> one run directory per cell -> tables, plots and a results file.
 
     secd grid run SPEC [--only CELL[,CELL...]] [--max-cells N]   # resumable; teachers first
+                  [--placement sequential|per-device|shard] [--workers N]
     secd grid status SPEC
     secd grid report SPEC [--out DIR] [--results PATH] [--device TEXT]
 
@@ -35,7 +36,10 @@ demonstration settings share one generated demonstrations file (`<out_dir>/demos
 
 `run` skips a cell whose results.json holds its full step count and whose conditions are evaluated,
 resumes an interrupted one from its newest checkpoint (`run.resume=true`), and runs one cell at a time
-in this process through `secd_jax.experiment.run`. `report` reads only the run directories: markdown
+in this process through `secd_jax.experiment.run` (`--placement sequential`, the default). With
+`--placement shard` each cell trains data-parallel over every device (`train.devices=auto`); with
+`--placement per-device` independent cells run side by side, one worker process per local device that
+sees that device alone (`run_per_device`: a student starts when its teacher has finished). `report` reads only the run directories: markdown
 and CSV tables (mean +- std across seeds, the pooled Wilson interval, NFE), a PNG of success per method
 and task with intervals, the learning curves, and `experiments/results/<name>.json` in the schema of
 `experiments.results` (whose `cell_from_run` reads each cell).
@@ -46,13 +50,17 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
+import fcntl
 import hashlib
 import importlib.util
 import io
 import json
+import os
 import pathlib
 import re
+import subprocess
 import sys
+import time
 from typing import Any, Mapping, Sequence
 
 import numpy as np
@@ -494,7 +502,12 @@ def _ensure_shared_demos(spec: GridSpec, cfg) -> None:
         return
     plain = dataclasses.replace(cfg, task=dataclasses.replace(cfg.task, demos=None))
     path.parent.mkdir(parents=True, exist_ok=True)
-    experiment.ensure_demos(plain, experiment.make_env(plain), path.parent)
+    # Cells run side by side (--placement per-device) may need the same file: the first generates it
+    # under the lock, the others wait and then find it (the file is written whole, then renamed).
+    with open(path.parent / ".lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not path.exists():
+            experiment.ensure_demos(plain, experiment.make_env(plain), path.parent)
 
 
 def _device() -> dict[str, str]:
@@ -523,16 +536,8 @@ def evaluate_condition(cell: Cell, cond: Condition) -> dict[str, Any]:
     return doc
 
 
-def run(spec: GridSpec, *, only: Sequence[str] = (), max_cells: int | None = None, runner=None) -> list[str]:
-    """Run the grid's unfinished cells (teachers first), one at a time; returns the ids that did work.
-
-    only: cell ids to run (their teachers are added); max_cells: stop after this many cells did work
-    (finished cells that are skipped do not count). runner: `experiment.run` (a test may wrap it).
-    """
-    from secd_jax import _io, experiment
-    from experiments.results import git_commit
-
-    runner = runner or experiment.run
+def _selection(spec: GridSpec, only: Sequence[str], max_cells: int | None) -> tuple[dict[str, Cell], list[Cell]]:
+    """({id: cell} of the spec, the cells to consider in run order): `only`'s cells and their teachers."""
     cells = {c.id: c for c in spec.cells()}
     if only:
         unknown = [c for c in only if c not in cells]
@@ -542,9 +547,28 @@ def run(spec: GridSpec, *, only: Sequence[str] = (), max_cells: int | None = Non
         selected = [c for c in cells.values() if c.id in chosen]
     else:
         selected = list(cells.values())
-    order = run_order(selected)
     if max_cells is not None and max_cells < 1:
         raise ValueError(f"--max-cells must be >= 1; got {max_cells}")
+    return cells, run_order(selected)
+
+
+def run(spec: GridSpec, *, only: Sequence[str] = (), max_cells: int | None = None, runner=None,
+        placement: str = "sequential") -> list[str]:
+    """Run the grid's unfinished cells (teachers first), one at a time; returns the ids that did work.
+
+    only: cell ids to run (their teachers are added); max_cells: stop after this many cells did work
+    (finished cells that are skipped do not count). runner: `experiment.run` (a test may wrap it).
+    placement: 'sequential' (each cell on `train.devices` as its config says, 1 by default) or 'shard'
+    (each cell data-parallel over every device, `train.devices=auto`; see secd_jax.parallel).
+    """
+    from secd_jax import _io, experiment
+    from experiments.results import git_commit
+
+    runner = runner or experiment.run
+    if placement not in ("sequential", "shard"):
+        raise ValueError(f"placement {placement!r} is not run in this process: 'sequential' or 'shard' here, "
+                         "'per-device' through run_per_device")
+    cells, order = _selection(spec, only, max_cells)
     worked: list[str] = []
     for n, cell in enumerate(order, 1):
         st = cell_state(spec, cell)
@@ -564,6 +588,8 @@ def run(spec: GridSpec, *, only: Sequence[str] = (), max_cells: int | None = Non
             _log(f"{head}: training" + (f", resuming from step {st['step']}" if st["state"] == "partial" else "")
                  + (f" (teacher {cell.teacher})" if cell.teacher else "") + f", {st['steps']} steps x {spec.seeds} seed(s)")
             cfg = cell_config(spec, cell)
+            if placement == "shard":
+                cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, devices="auto"))
             _ensure_shared_demos(spec, cfg)
             runner(cfg)
             record = {"grid": spec.name, "cell": cell.id, "task": cell.task, "method": cell.method,
@@ -578,6 +604,151 @@ def run(spec: GridSpec, *, only: Sequence[str] = (), max_cells: int | None = Non
             _log(f"{head}: {cond.name}: success per seed {[r['success_rate'] for r in doc['per_seed']]}"
                  f" ({latency.describe(doc)})")
     return worked
+
+
+# ------------------------------------------------------------------------- cells side by side
+
+PLACEMENTS = ("sequential", "per-device", "shard")
+_ROOT = pathlib.Path(__file__).resolve().parents[1]  # the folder holding experiments/ and secd_jax/
+
+
+def local_devices() -> tuple[str, int]:
+    """(platform, count) of this machine's JAX devices, asked of a child process: the parent of the
+    per-device workers must not start JAX itself (on a GPU it would reserve most of every card's memory
+    for a process that trains nothing)."""
+    code = "import json, jax; d = jax.local_devices(); print(json.dumps([d[0].platform, len(d)]))"
+    env = dict(os.environ, XLA_PYTHON_CLIENT_PREALLOCATE="false")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=False)
+    if out.returncode != 0:
+        raise RuntimeError(f"could not list this machine's JAX devices: {out.stderr.strip()[-2000:]}")
+    platform, count = json.loads(out.stdout.strip().splitlines()[-1])
+    return str(platform), int(count)
+
+
+def slot_env(platform: str, slot: int, base: Mapping[str, str] | None = None) -> dict[str, str]:
+    """The environment of the worker on device slot `slot`, which sees that one device alone.
+
+    cuda/gpu: CUDA_VISIBLE_DEVICES is the slot-th of the parent's visible cards (all cards when unset);
+    cpu: one host device (a forced --xla_force_host_platform_device_count is dropped), the workers share
+    the cores. SECD_GRID_SLOT names the slot in the worker's log."""
+    env = dict(os.environ if base is None else base)
+    if platform in ("gpu", "cuda"):
+        visible = [v.strip() for v in env.get("CUDA_VISIBLE_DEVICES", "").split(",") if v.strip()]
+        if visible and slot >= len(visible):
+            raise ValueError(f"device slot {slot} is not among CUDA_VISIBLE_DEVICES={env['CUDA_VISIBLE_DEVICES']}")
+        env["CUDA_VISIBLE_DEVICES"] = visible[slot] if visible else str(slot)
+    elif platform == "cpu":
+        flags = re.sub(r"--xla_force_host_platform_device_count=\d+", "", env.get("XLA_FLAGS", ""))
+        env["XLA_FLAGS"] = " ".join(flags.split())
+        env["JAX_PLATFORMS"] = "cpu"
+    else:
+        raise ValueError(f"--placement per-device knows how to give a worker one cpu or cuda device; this "
+                         f"machine's devices are {platform!r} (use --placement shard or sequential)")
+    env["SECD_GRID_SLOT"] = str(slot)
+    env["PYTHONPATH"] = os.pathsep.join([str(_ROOT)] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
+    return env
+
+
+def _launch_worker(spec_path: str, cell: Cell, env: Mapping[str, str], log_path: pathlib.Path) -> subprocess.Popen:
+    """`secd grid run SPEC --only CELL` in a child process, its output appended to log_path."""
+    with open(log_path, "ab") as log:
+        return subprocess.Popen([sys.executable, "-m", "experiments.grid", "run", str(spec_path), "--only", cell.id],
+                                env=dict(env), stdout=log, stderr=subprocess.STDOUT)
+
+
+def _tail(path: pathlib.Path, lines: int = 20) -> str:
+    try:
+        return "\n".join(path.read_text(errors="replace").replace("\r", "\n").splitlines()[-lines:])
+    except OSError:
+        return "(no log)"
+
+
+def run_per_device(spec_path: str | pathlib.Path, *, only: Sequence[str] = (), max_cells: int | None = None,
+                   workers: int | None = None, devices: tuple[str, int] | None = None, launch=None,
+                   poll_s: float = 2.0) -> tuple[list[str], dict[str, str]]:
+    """Run the grid's unfinished cells side by side, one worker process per local device, each seeing
+    only its own device (`slot_env`); returns (ids that finished, {id: why} of those that failed).
+
+    A cell starts when a device is free and its teacher (distilled methods) has finished; a student
+    of a failed teacher is not started. A failed cell does not stop the others: its log's last lines are
+    printed and the rest of the grid runs. Every worker is `secd grid run SPEC --only CELL` (resumable),
+    so an interrupted grid continues where it stopped with either placement. Logs:
+    `<out_dir>/logs/<cell>.log`.
+
+    workers: parallel cells (default: the number of local devices; on the CPU any number, sharing the
+    cores); devices: (platform, count) instead of asking JAX (`local_devices`); launch(cell, env,
+    log_path) -> Popen-like with poll/terminate/wait (a test may replace the worker).
+    """
+    spec = load_spec(spec_path)
+    _, order = _selection(spec, only, max_cells)
+    platform, count = devices or local_devices()
+    slots = count if workers is None else workers
+    if isinstance(slots, bool) or not isinstance(slots, int) or slots < 1:
+        raise ValueError(f"--workers must be an integer >= 1; got {slots!r}")
+    if platform != "cpu" and slots > count:
+        raise ValueError(f"--workers {slots} exceeds this machine's {count} {platform} device(s): one cell per device")
+    slot_env(platform, 0)  # refuses a platform it cannot split before anything starts
+    launch = launch or (lambda cell, env, log_path: _launch_worker(str(spec_path), cell, env, log_path))
+    waiting: list[Cell] = []
+    for cell in order:
+        if cell_state(spec, cell)["state"] == "done":
+            _log(f"grid {spec.name}: {cell.id}: done, skipped")
+        else:
+            waiting.append(cell)
+    if max_cells is not None:
+        waiting = waiting[:max_cells]
+    log_dir = pathlib.Path(spec.out_dir) / "logs"
+    log_dir.mkdir(parents=True, exist_ok=True)
+    _log(f"grid {spec.name}: {len(waiting)} cell(s) to run on {slots} {platform} worker(s)")
+    free, running = list(range(slots)), {}
+    finished: list[str] = []
+    failed: dict[str, str] = {}
+    try:
+        while waiting or running:
+            for slot, (cell, proc, t0, log_path) in list(running.items()):
+                rc = proc.poll()
+                if rc is None:
+                    continue
+                del running[slot]
+                free.append(slot)
+                if rc == 0:
+                    finished.append(cell.id)
+                    _log(f"grid {spec.name}: {cell.id} finished on slot {slot} in {time.monotonic() - t0:.0f} s")
+                else:
+                    failed[cell.id] = f"exit status {rc}, log {log_path}"
+                    _log(f"grid {spec.name}: {cell.id} FAILED on slot {slot} (exit status {rc}); the end of "
+                         f"{log_path}:\n{_tail(log_path)}")
+            for cell in list(waiting):
+                if cell.teacher in failed:
+                    waiting.remove(cell)
+                    failed[cell.id] = f"its teacher {cell.teacher} failed"
+                    _log(f"grid {spec.name}: {cell.id} not started: its teacher {cell.teacher} failed")
+            busy = {c.id for c in waiting} | {c.id for c, *_ in running.values()}
+            for cell in list(waiting):
+                if not free:
+                    break
+                if cell.teacher in busy:
+                    continue
+                slot = min(free)
+                free.remove(slot)
+                waiting.remove(cell)
+                log_path = log_dir / f"{cell.id}.log"
+                running[slot] = (cell, launch(cell, slot_env(platform, slot), log_path), time.monotonic(), log_path)
+                _log(f"grid {spec.name}: {cell.id} started on slot {slot} ({platform}), log {log_path}")
+            if waiting and not running:
+                raise RuntimeError(f"grid {spec.name}: cells {[c.id for c in waiting]} wait for teachers that never run")
+            if running:
+                time.sleep(poll_s)
+    except BaseException:
+        for cell, proc, _, _ in running.values():
+            proc.terminate()  # a worker stopped here resumes from its newest checkpoint next time
+        for cell, proc, _, _ in running.values():
+            try:
+                proc.wait(timeout=60)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+        raise
+    return finished, failed
 
 
 # ------------------------------------------------------------------------------------------ status
@@ -789,6 +960,11 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("spec")
     r.add_argument("--only", action="append", default=[], metavar="CELL[,CELL...]")
     r.add_argument("--max-cells", type=int, default=None)
+    r.add_argument("--placement", choices=PLACEMENTS, default="sequential",
+                   help="sequential: one cell at a time here (default); per-device: one cell per local device, "
+                        "side by side in worker processes; shard: each cell data-parallel over every device")
+    r.add_argument("--workers", type=int, default=None,
+                   help="per-device: cells run side by side (default: the local devices; on the CPU any number)")
     s = sub.add_parser("status", help="each cell's state")
     s.add_argument("spec")
     t = sub.add_parser("report", help="tables, plots and experiments/results/<name>.json")
@@ -800,9 +976,18 @@ def main(argv: list[str] | None = None) -> int:
     spec = load_spec(a.spec)
     if a.cmd == "run":
         only = [c for item in a.only for c in item.split(",") if c]
-        worked = run(spec, only=only, max_cells=a.max_cells)
+        if a.workers is not None and a.placement != "per-device":
+            raise ValueError("--workers goes with --placement per-device")
+        failed: dict[str, str] = {}
+        if a.placement == "per-device":
+            worked, failed = run_per_device(a.spec, only=only, max_cells=a.max_cells, workers=a.workers)
+        else:
+            worked = run(spec, only=only, max_cells=a.max_cells, placement=a.placement)
         print("\n".join(status_lines(spec)))
         print(f"ran {len(worked)} cell(s): {', '.join(worked) or 'none'}")
+        if failed:
+            print("failed: " + "; ".join(f"{k} ({v})" for k, v in failed.items()))
+            return 1
     elif a.cmd == "status":
         print("\n".join(status_lines(spec)))
     else:

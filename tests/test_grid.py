@@ -93,6 +93,93 @@ def test_specs_load_from_json_and_python_files(tmp_path):
         grid.load_spec(tmp_path / "missing.json")
 
 
+# ------------------------------------------------------------------ cells side by side (placement)
+
+
+def test_a_worker_sees_only_its_own_device():
+    env = grid.slot_env("cuda", 1, {"CUDA_VISIBLE_DEVICES": "4,6,7", "PYTHONPATH": "/x"})
+    assert env["CUDA_VISIBLE_DEVICES"] == "6" and env["SECD_GRID_SLOT"] == "1"
+    assert env["PYTHONPATH"].split(":") == [str(grid._ROOT), "/x"]  # the workers import this checkout
+    assert grid.slot_env("gpu", 3, {})["CUDA_VISIBLE_DEVICES"] == "3"
+    with pytest.raises(ValueError, match="not among CUDA_VISIBLE_DEVICES"):
+        grid.slot_env("cuda", 2, {"CUDA_VISIBLE_DEVICES": "0,1"})
+    cpu = grid.slot_env("cpu", 0, {"XLA_FLAGS": "--xla_force_host_platform_device_count=8 --xla_dump_to=/d"})
+    assert cpu["XLA_FLAGS"] == "--xla_dump_to=/d" and cpu["JAX_PLATFORMS"] == "cpu"
+    with pytest.raises(ValueError, match="cpu or cuda"):
+        grid.slot_env("tpu", 0, {})
+
+
+_FAKE_WORKER = """
+import json, os, sys, time
+t0 = time.time(); time.sleep(float(sys.argv[2]))
+json.dump({"cell": sys.argv[1], "start": t0, "end": time.time(), "slot": os.environ["SECD_GRID_SLOT"],
+           "cuda": os.environ.get("CUDA_VISIBLE_DEVICES")}, open(sys.argv[3], "w"))
+sys.exit(int(sys.argv[4]))
+"""
+
+
+def _fake_launcher(tmp_path, fail=()):
+    """Real child processes that record when they ran and what device they saw, instead of training."""
+    import subprocess
+    import sys
+
+    def launch(cell, env, log_path):
+        rc = 3 if cell.method in fail else 0
+        return subprocess.Popen([sys.executable, "-c", _FAKE_WORKER, cell.id, "0.5", str(tmp_path / f"{cell.id}.rec"),
+                                 str(rc)], env=env, stdout=open(log_path, "ab"), stderr=subprocess.STDOUT)
+    return launch
+
+
+def _records(tmp_path):
+    return {r["cell"]: r for r in (json.loads(p.read_text()) for p in tmp_path.glob("*.rec"))}
+
+
+def test_per_device_runs_independent_cells_side_by_side_and_a_student_after_its_teacher(tmp_path):
+    path = tmp_path / "g.json"
+    path.write_text(json.dumps(_spec(axes={"method": ["onedp-s", "dp-ddim16", "secd-D"]}, out_dir=str(tmp_path / "g"))))
+    spec = grid.load_spec(path)
+    ids = {c.method: c.id for c in spec.cells()}
+    finished, failed = grid.run_per_device(path, devices=("cuda", 2), launch=_fake_launcher(tmp_path), poll_s=0.05)
+    rec = _records(tmp_path)
+    assert failed == {} and sorted(finished) == sorted(ids.values()) and set(rec) == set(ids.values())
+    teacher, student, other = rec[ids["dp-ddim16"]], rec[ids["onedp-s"]], rec[ids["secd-D"]]
+    # the teacher and the independent cell ran at the same time, on different cards
+    assert teacher["start"] < other["end"] and other["start"] < teacher["end"]
+    assert {teacher["cuda"], other["cuda"]} == {"0", "1"}
+    assert student["start"] >= teacher["end"]  # it reads the teacher's best.npz
+    assert (tmp_path / "g" / "logs" / f"{ids['onedp-s']}.log").exists()
+
+
+def test_per_device_keeps_going_past_a_failed_cell_and_skips_its_students(tmp_path, capsys):
+    path = tmp_path / "g.json"
+    path.write_text(json.dumps(_spec(axes={"method": ["onedp-s", "dp-ddim16", "secd-D"]}, out_dir=str(tmp_path / "g"))))
+    ids = {c.method: c.id for c in grid.load_spec(path).cells()}
+    finished, failed = grid.run_per_device(path, devices=("cpu", 1), workers=1, poll_s=0.05,
+                                           launch=_fake_launcher(tmp_path, fail=("dp-ddim16",)))
+    assert finished == [ids["secd-D"]] and set(_records(tmp_path)) == {ids["dp-ddim16"], ids["secd-D"]}
+    assert failed[ids["dp-ddim16"]].startswith("exit status 3") and "teacher" in failed[ids["onedp-s"]]
+    assert f"{ids['dp-ddim16']} FAILED" in capsys.readouterr().out
+    with pytest.raises(ValueError, match="exceeds this machine's 1 cuda device"):
+        grid.run_per_device(path, devices=("cuda", 1), workers=2, launch=_fake_launcher(tmp_path))
+    with pytest.raises(ValueError, match="--workers must be an integer >= 1"):
+        grid.run_per_device(path, devices=("cpu", 1), workers=0, launch=_fake_launcher(tmp_path))
+
+
+def test_shard_placement_trains_every_cell_over_all_devices(tmp_path):
+    import pathlib
+
+    spec = grid.GridSpec.from_dict(_spec(axes={"method": ["secd-D", "mp1"]}, eval={}, out_dir=str(tmp_path)))
+    seen = []
+
+    def runner(cfg):
+        seen.append(cfg.train.devices)
+        pathlib.Path(cfg.run.out_dir).mkdir(parents=True)
+
+    assert len(grid.run(spec, runner=runner, placement="shard")) == 2 and seen == ["auto", "auto"]
+    with pytest.raises(ValueError, match="per-device"):
+        grid.run(spec, runner=runner, placement="per-device")
+
+
 # ------------------------------------------------------------------ evaluation-only env settings
 
 
