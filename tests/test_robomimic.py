@@ -275,6 +275,34 @@ def test_runner_schedules_episodes_over_slots_and_ends_them_on_success():
     assert not short["success"].any()
 
 
+class FakeConn:
+    """A worker's end of the pipe that answers each message with the next of `replies`."""
+
+    def __init__(self, *replies):
+        self.replies, self.sent = list(replies), []
+
+    def send(self, msg):
+        self.sent.append(msg)
+
+    def recv(self):
+        return self.replies.pop(0)
+
+
+def test_pool_round_reads_every_workers_answer_before_raising():
+    def pool_of(*conns):
+        pool = runner.Pool.__new__(runner.Pool)  # the parent's side only: no processes
+        pool.workers, pool.envs_per_worker, pool.restarts, pool.logs = len(conns), 1, 0, {}
+        pool._conns = list(conns)
+        return pool
+
+    bad, good = FakeConn(("error", "ValueError: bad command")), FakeConn(("ok", ["sizes"]), ("ok", ["obs"]))
+    pool = pool_of(bad, good)
+    with pytest.raises(RuntimeError, match="robomimic worker 0: ValueError: bad command"):
+        pool.round({0: [("bogus",)], 1: [("sizes",)]})
+    # worker 1's answer to that round was read: its next answer belongs to the next round
+    assert pool.round({1: [("reset", 3)]}) == {1: ["obs"]}
+
+
 # ---------------------------------------------------------------------------------- slow: robosuite
 @pytest.fixture(scope="module")
 def lift_demos(tmp_path_factory):

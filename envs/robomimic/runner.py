@@ -170,7 +170,8 @@ class Pool:
         pending = dict(per_worker)
         results: dict[int, list[Any]] = {slot: [] for slot in commands}
         tries = {w: 0 for w in pending}
-        while pending:
+        errors: list[str] = []  # raised once every sent worker has answered: an answer left in a pipe
+        while pending:          # would be read as the reply to the next round
             sent = []
             for w, items in pending.items():
                 msg = [(c[0], slot % self.envs_per_worker, *c[1:]) for slot, c in items]
@@ -187,12 +188,15 @@ class Pool:
                     failed.append(w)
                     continue
                 if status != "ok":
-                    raise RuntimeError(f"robomimic worker {w}: {out}")
+                    errors.append(f"robomimic worker {w}: {out}")
+                    continue
                 for (slot, _), r in zip(pending[w], out):
                     results[slot].append(r)
             done = [w for w in pending if w not in failed]
             for w in done:
                 del pending[w]
+            if errors:
+                raise RuntimeError("; ".join(errors))
             for w in failed:
                 tries[w] += 1
                 if tries[w] > MAX_RESTARTS:
