@@ -326,8 +326,8 @@ def test_scripted_lift_dataset_replays_its_successes(lift_demos):
     assert gen["success_rate"] >= 0.75 and len(f["demos"]) == 4
     assert set(LIFT_OBS) <= set(f["demos"][0]["obs"]) and f["demos"][0]["actions"].shape[1] == 7
     env = suite.make_env(suite.parse_env_args(f["metadata"]["env_args"]))
-    with h5py.File(lift_demos) as h:
-        models = [h[f"data/{n}"].attrs["model_file"] for n in f["names"]]
+    models = rdemos.model_files(lift_demos, f["names"])
+    keys = tuple(LIFT_OBS)
     for demo, model in zip(f["demos"], models):
         recorded = demo["rewards"] > 0
         replayed = rdemos.replay(env, model, demo["states"], demo["actions"])
@@ -335,6 +335,11 @@ def test_scripted_lift_dataset_replays_its_successes(lift_demos):
         assert recorded.any() and replayed[first:].any()
         assert int(np.argmax(replayed)) == first  # the same first success step
         assert not replayed[:first].any()
+        # the replay steps like the recording, not merely to the same outcome: restoring the first state
+        # rebuilds the controllers there and restarts the observables' clocks (before: 2e-3 off at step 1)
+        obs = rdemos.replay_observed(env, model, demo["states"], demo["actions"], keys)["obs"]
+        rec = np.concatenate([demo["obs"][k] for k in keys], 1)
+        np.testing.assert_allclose(obs[:20], rec[:20], atol=1e-4)
 
 
 @pytest.mark.slow

@@ -12,6 +12,9 @@ keys. Only successful episodes are kept; the expert's success rate over all atte
 
 `replay(env, model_file, states, actions)` re-executes a demo's actions from its first state in its own
 model and returns the per-step success: the check that the file reproduces its successes.
+`replay_observed` is the same replay with the observations and joint positions it passes through
+(`model_files` reads the models). A demo without a model_file is restored in the model of a fresh
+reset.
 """
 
 from __future__ import annotations
@@ -90,13 +93,36 @@ def generate(task_name: str, episodes: int, *, seed: int = 0, workers: int | Non
     return out, stats, env_args
 
 
-def replay(env, model_file: str, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
-    """[T] bool success after each re-executed action of a demo, from states[0] in model `model_file`."""
+def model_files(path, names) -> list[str | None]:
+    """The `model_file` attribute (the episode's MJCF) of demos `names` of a RoboMimic file (None where absent)."""
+    import h5py
+
+    with h5py.File(path, "r") as f:
+        return [f[f"data/{n}"].attrs.get("model_file") for n in names]
+
+
+def _load_model(env, model_file: str | None) -> None:
     env.reset()
-    env.reset_from_xml_string(model_file)
-    suite.restore_state(env, states[0])
+    if model_file:
+        env.reset_from_xml_string(model_file)
+
+
+def replay_observed(env, model_file: str | None, states: np.ndarray, actions: np.ndarray, obs_keys) -> dict:
+    """A demo's actions [T, Da] re-executed from states[0] in its own model: obs [T, Do] (`obs_keys`,
+    before each action, as the file records them), success [T] after each action, qpos [T, nq] after
+    each action (recorded states[t + 1, 1:1 + nq]: a flat state is time, qpos, qvel)."""
+    _load_model(env, model_file)
+    raw = suite.restore_state(env, states[0])
+    obs, qpos = [], []
     success = np.zeros(len(actions), bool)
     for t, a in enumerate(actions):
-        env.step(np.asarray(a, np.float64))
+        obs.append(suite.flat_obs(raw, obs_keys) if obs_keys else np.zeros(0, np.float32))
+        raw, _, _, _ = env.step(np.asarray(a, np.float64))
         success[t] = env._check_success()
-    return success
+        qpos.append(np.array(env.sim.data.qpos, np.float64))
+    return {"obs": np.stack(obs), "success": success, "qpos": np.stack(qpos)}
+
+
+def replay(env, model_file: str, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
+    """[T] bool success after each re-executed action of a demo, from states[0] in model `model_file`."""
+    return replay_observed(env, model_file, states, actions, ())["success"]

@@ -263,9 +263,24 @@ def flat_state(env) -> np.ndarray:
 
 
 def restore_state(env, state: np.ndarray) -> dict:
-    """Set the sim to a flat `state` (RoboMimic's reset_to) and return the observation there."""
+    """Set the sim to a flat `state` (RoboMimic's reset_to) and return the observation there, leaving the
+    env as a reset at that state would: a replay from a demo's first state then steps like the recording.
+
+    Two things beyond the MuJoCo state: the controllers are rebuilt at the restored joints, as
+    robosuite's Robot.reset builds them (otherwise their goal and reference poses are those of the last
+    reset, and the first delta action moves the arm centimetres off the recording); and the observables'
+    clocks and cache are cleared before the forced update (each forced update advances their sampling
+    clock by one physics step, so a second one after the reset's samples every later observation one
+    substep off, and the cache holds values of the previous model)."""
     env.sim.set_state_from_flattened(np.asarray(state, np.float64))
     env.sim.forward()
+    for robot in env.robots:
+        robot._load_controller()
+        robot.composite_controller.update_state()
+        robot.composite_controller.reset()
+    env._obs_cache = {}
+    for observable in env._observables.values():
+        observable.reset()
     return env._get_observations(force_update=True)
 
 
