@@ -7,7 +7,9 @@ Frames replay the stored states on one CPU MjData: write qpos (and mocap_pos), `
 and geoms are wrong without it), `mujoco.Renderer.update_scene/render`. The GL backend comes from
 MUJOCO_GL, which MuJoCo reads when it is first imported; `main()` defaults it to "egl" (software EGL
 through Mesa works on CPU machines: libegl1 + libgl1-mesa-dri; "osmesa" needs libosmesa6). This module
-imports mujoco lazily so that default can still take effect.
+imports mujoco lazily so that default can still take effect. `default_gl()` is that choice for the
+command line and for the RoboMimic workers (envs.robomimic.runner), which render robosuite's scene
+while they step it.
 """
 
 from __future__ import annotations
@@ -23,7 +25,53 @@ def gl_backend() -> str:
     return os.environ.get("MUJOCO_GL", "")
 
 
+def default_gl() -> None:
+    """Headless OpenGL for videos: MUJOCO_GL=egl unless the user chose a backend or no libEGL exists.
+
+    mujoco reads MUJOCO_GL when it is first imported and imports its EGL bindings then, so the choice is
+    made before any env is built; on a machine without libEGL the variable is left alone (`import
+    mujoco` would fail with egl), and runs finish without videos, saying why.
+    """
+    import ctypes.util
+
+    if "MUJOCO_GL" not in os.environ and ctypes.util.find_library("EGL"):
+        os.environ["MUJOCO_GL"] = "egl"
+
+
+class NoGLBackend(RuntimeError):
+    """No OpenGL context could be made for rendering; the message names MUJOCO_GL's backend and what
+    a headless machine needs installed."""
+
+
 _GL_FAILURE: list[str] = []  # MuJoCo aborts the whole process on a render context created after a failed one
+
+
+def make_renderer(mj_model, width: int, height: int):
+    """A mujoco.Renderer of `mj_model`; NoGLBackend when no GL context can be made (remembered: a later
+    call raises at once instead of letting MuJoCo abort the process on a second context)."""
+    import mujoco
+
+    if _GL_FAILURE:
+        raise NoGLBackend(f"rendering failed earlier in this process ({_GL_FAILURE[0]}); not retried")
+    off = mj_model.vis.global_
+    if width > off.offwidth or height > off.offheight:  # mujoco.Renderer's own check, before any GL work
+        raise ValueError(f"{width}x{height} frames exceed the model's offscreen buffer {off.offwidth}x{off.offheight}")
+    try:
+        return mujoco.Renderer(mj_model, height, width)
+    except Exception as exc:
+        backend = gl_backend() or "unset (glfw, which needs a display)"
+        msg = (f"no OpenGL context for MUJOCO_GL={backend}: {type(exc).__name__}: {exc}".splitlines()[0]
+               + "; headless rendering needs MUJOCO_GL=egl (libegl1 + libgl1-mesa-dri) or MUJOCO_GL=osmesa "
+               "(libosmesa6), set before mujoco is first imported")
+        _GL_FAILURE.append(msg)
+        raise NoGLBackend(msg) from exc
+
+
+def render_frame(renderer, data, camera: str) -> np.ndarray:
+    """[H, W, 3] uint8 of MjData `data` seen from `camera`. Reads the kinematics `data` holds (a stepped
+    simulation's are current; `render_states` forwards each written state first) and changes nothing."""
+    renderer.update_scene(data, camera=camera)
+    return renderer.render().copy()
 
 
 def render_states(mj_model, states: np.ndarray, layout: dict, *, width: int = 320, height: int = 240,
@@ -37,13 +85,7 @@ def render_states(mj_model, states: np.ndarray, layout: dict, *, width: int = 32
         raise ValueError(f"states must have shape [T, {nq + nv + nm}] (qpos, qvel, mocap_pos); got {list(states.shape)}")
     data = mujoco.MjData(mj_model)
     frames = []
-    if _GL_FAILURE:
-        raise RuntimeError(f"rendering failed earlier in this process ({_GL_FAILURE[0]}); not retried")
-    try:
-        renderer = mujoco.Renderer(mj_model, height, width)
-    except Exception as exc:
-        _GL_FAILURE.append(f"{type(exc).__name__}: {exc}".splitlines()[0])
-        raise
+    renderer = make_renderer(mj_model, width, height)
     try:
         for s in states[::stride]:
             data.qpos[:] = s[:nq]
@@ -51,8 +93,7 @@ def render_states(mj_model, states: np.ndarray, layout: dict, *, width: int = 32
             if nm:
                 data.mocap_pos[:] = s[nq + nv:].reshape(-1, 3)
             mujoco.mj_forward(mj_model, data)
-            renderer.update_scene(data, camera=camera)
-            frames.append(renderer.render().copy())
+            frames.append(render_frame(renderer, data, camera))
     finally:
         renderer.close()
     return np.stack(frames)

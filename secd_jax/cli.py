@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import pathlib
 import sys
 
@@ -48,16 +47,10 @@ def _split_overrides(items: list[str]) -> list[str]:
 
 
 def _default_gl() -> None:
-    """Headless OpenGL for videos: MUJOCO_GL=egl unless the user chose a backend or no libEGL exists.
+    """MUJOCO_GL=egl unless chosen or no libEGL exists (`envs.render.default_gl`), before mujoco loads."""
+    from envs import render
 
-    mujoco reads MUJOCO_GL when it is first imported and imports its EGL bindings then, so the choice is
-    made before any env is built; on a machine without libEGL the variable is left alone (`import
-    mujoco` would fail with egl), and runs finish without videos, saying why.
-    """
-    import ctypes.util
-
-    if "MUJOCO_GL" not in os.environ and ctypes.util.find_library("EGL"):
-        os.environ["MUJOCO_GL"] = "egl"
+    render.default_gl()
 
 
 def cmd_train(argv: list[str]) -> int:

@@ -1,4 +1,5 @@
-"""Headless rendering of a demo file to mp4 + contact sheet through the CLI (software EGL on CPU)."""
+"""Headless rendering of a demo file to mp4 + contact sheet through the CLI (software EGL on CPU), and the
+renderer's refusals (no GL backend, frames larger than the model's offscreen buffer)."""
 
 from __future__ import annotations
 
@@ -11,8 +12,6 @@ import numpy as np
 import pytest
 
 from test_envs_demos import cup_place_demos  # noqa: F401  (shared module fixture: one generated file)
-
-pytestmark = [pytest.mark.mjx, pytest.mark.slow]
 
 _PROBE = (
     "import mujoco; m = mujoco.MjModel.from_xml_string('<mujoco><worldbody><geom size=\"1\"/></worldbody></mujoco>');"
@@ -32,6 +31,35 @@ def _gl_backend() -> str | None:
     return None
 
 
+def test_make_renderer_names_the_missing_backend_and_does_not_retry(monkeypatch):
+    import mujoco
+
+    from envs import render
+
+    model = mujoco.MjModel.from_xml_string("<mujoco/>")
+    monkeypatch.setattr(render, "_GL_FAILURE", [])
+    with pytest.raises(ValueError, match="exceed the model's offscreen buffer 640x480"):
+        render.make_renderer(model, 1000, 480)
+    assert render._GL_FAILURE == []  # a size error is not a GL failure: later renders still try
+    made = []
+
+    def no_context(*args):
+        made.append(args)
+        raise RuntimeError("gladLoadGL error")
+
+    monkeypatch.setattr(mujoco, "Renderer", no_context)
+    monkeypatch.setenv("MUJOCO_GL", "osmesa")
+    with pytest.raises(render.NoGLBackend, match=r"no OpenGL context for MUJOCO_GL=osmesa: RuntimeError: gladLoadGL "
+                                                 r"error; headless rendering needs MUJOCO_GL=egl \(libegl1"):
+        render.make_renderer(model, 32, 24)
+    # MuJoCo aborts the process on a context made after a failed one: the next call raises at once
+    with pytest.raises(render.NoGLBackend, match="failed earlier in this process"):
+        render.make_renderer(model, 32, 24)
+    assert len(made) == 1
+
+
+@pytest.mark.mjx
+@pytest.mark.slow
 def test_render_cli_mp4_and_contact_sheet(cup_place_demos, tmp_path):  # noqa: F811
     backend = _gl_backend()
     if backend is None:
