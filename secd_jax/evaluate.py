@@ -125,8 +125,15 @@ def expert_planner(expert: Callable[[Any, jax.Array], jax.Array], n_obs_steps: i
     return plan
 
 
+def host_simulated(env) -> bool:
+    """True for an env simulated on the host that brings its own `make_rollout` (RoboMimic over
+    robosuite), False for an MJX env: the switch every caller of the evaluator reads."""
+    return getattr(env, "make_rollout", None) is not None
+
+
 def make_rollout(
-    env, planner: Planner, cfg: EvalConfig, *, record_qpos: bool = False, info_keys: tuple[str, ...] = EPISODE_INFO_KEYS
+    env, planner: Planner, cfg: EvalConfig, *, record_qpos: bool = False, info_keys: tuple[str, ...] = EPISODE_INFO_KEYS,
+    record_frames: tuple[int, int, str] | None = None,
 ) -> Callable:
     """rollout(params, keys [E, 2]) -> per-episode results (jitted, vmapped over episodes).
 
@@ -139,13 +146,19 @@ def make_rollout(
     it runs with and, when eval.latency_ms / eval.latency_model set it, the latency it came from (a
     latency model reads the planner's `method` and `nfe`, which `policy_planner` sets).
 
-    An env that carries its own `make_rollout` is simulated on the host, not in MJX (RoboMimic tasks:
-    `envs.robomimic.runner`, robosuite in CPU worker processes, the policy batched on the device): the
-    call goes there, with the same episodes, results and `.delay`.
+    An env that carries its own `make_rollout` is simulated on the host, not in MJX (`host_simulated`;
+    RoboMimic tasks: `envs.robomimic.runner`, robosuite in CPU worker processes, the policy batched on
+    the device): the call goes there, with the same episodes, results and `.delay`. Such an env renders
+    while it steps: record_frames (width, height, camera) adds frames, per episode [T, H, W, 3] uint8
+    (its model changes every episode, so it records no replayable states). An MJX rollout records
+    states (record_qpos) that `envs.render.render_states` replays afterwards, and refuses record_frames.
     """
-    host = getattr(env, "make_rollout", None)
-    if host is not None:
-        return host(planner, cfg, record_qpos=record_qpos, info_keys=info_keys)
+    if host_simulated(env):
+        kwargs = {} if record_frames is None else {"record_frames": tuple(record_frames)}
+        return env.make_rollout(planner, cfg, record_qpos=record_qpos, info_keys=info_keys, **kwargs)
+    if record_frames is not None:
+        raise ValueError(f"{getattr(env, 'name', env)}: an MJX rollout does not render; record its states "
+                         "(record_qpos=True) and replay them with envs.render.render_states")
     horizon, n_obs = planner.horizon, planner.n_obs_steps
     step_fn = getattr(planner, "step_fn", None)
     to_env_action = getattr(planner, "to_env_action", None)  # (state, action) -> the env's action

@@ -424,8 +424,6 @@ def check_eval_fits(cfg: config_lib.ExperimentConfig) -> dict[str, Any]:
 def check_before_writing(cfg: config_lib.ExperimentConfig, run_dir: pathlib.Path) -> None:
     """Refusals that must come before anything is written: an evaluation that cannot fit the chunk,
     and a run directory that holds someone else's files."""
-    if cfg.task.name.startswith(ROBOMIMIC_PREFIX) and cfg.run.videos:
-        raise ValueError(f"run.videos={cfg.run.videos}: videos of RoboMimic rollouts are not supported; set run.videos=0")
     if cfg.task.name.startswith(ROBOMIMIC_PREFIX) and cfg.train.devices != 1:
         # the evaluation's episodes would be split over the devices by a jitted program (parallel.
         # split_episodes), which cannot trace robosuite's worker processes

@@ -238,3 +238,17 @@ def test_all_seeds_in_one_program_equal_the_per_seed_evaluations():
         got, want = stats.summarize({k: v[s] for k, v in together.items()}), stats.summarize(alone)
         for key in ("episodes", "successes", "success_rate", "mean_length", "policy_calls_mean"):
             assert got[key] == want[key], key
+
+
+def test_an_mjx_rollout_refuses_frames_and_a_host_env_gets_them():
+    """Frames are rendered by a host-simulated env while it steps; an MJX rollout records states instead."""
+    import types
+
+    mjx_env = types.SimpleNamespace(name="cup_place")
+    with pytest.raises(ValueError, match="an MJX rollout does not render; record its states"):
+        evaluate.make_rollout(mjx_env, None, evaluate.EvalConfig(), record_frames=(32, 24, "overview"))
+    calls = []
+    host = types.SimpleNamespace(make_rollout=lambda planner, cfg, **kw: calls.append(kw) or "rollout")
+    assert evaluate.make_rollout(host, None, evaluate.EvalConfig(), record_frames=[32, 24, "agentview"]) == "rollout"
+    assert evaluate.make_rollout(host, None, evaluate.EvalConfig()) == "rollout"
+    assert calls[0]["record_frames"] == (32, 24, "agentview") and "record_frames" not in calls[1]

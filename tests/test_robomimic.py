@@ -197,12 +197,20 @@ def test_presets_follow_the_paper():
         assert (cfg.train.batch_size, cfg.train.lr, cfg.eval.num_episodes) == (100, 1e-4, 100)
         assert robomimic.TASKS[name][2] == horizon and cfg.run.videos == 0
     assert config.preset("robomimic_transport").task.obs_keys[-1] == "robot1_gripper_qpos"
-    with pytest.raises(ValueError, match="videos of RoboMimic rollouts"):
-        experiment.check_before_writing(config.apply_overrides(config.preset("robomimic_lift"), ["run.videos=1"]),
-                                        __import__("pathlib").Path("/nonexistent"))
     with pytest.raises(ValueError, match="RoboMimic tasks train on one device"):
         experiment.check_before_writing(config.apply_overrides(config.preset("robomimic_lift"), ["train.devices=2"]),
                                         __import__("pathlib").Path("/nonexistent"))
+
+
+def test_a_run_may_ask_for_videos_of_a_robomimic_task(tmp_path):
+    import dataclasses
+    import pathlib
+
+    from secd_jax import config, experiment
+
+    cfg = config.apply_overrides(config.preset("robomimic_lift"), ["run.videos=2"])
+    cfg = dataclasses.replace(cfg, task=lift_task(write_old_layout(tmp_path / "old.hdf5")))
+    experiment.check_before_writing(cfg, pathlib.Path(tmp_path / "run"))  # refused before the workers rendered
 
 
 def test_demos_refuse_transport_and_mjx_only_options(tmp_path):
@@ -225,10 +233,16 @@ def test_episode_seeds_are_the_keys_words():
 class LinePool:
     """Pool.round's contract over a 1-D point (obs = [position]; an action adds its first entry; success
     at position >= 1), so the runner's scheduling is checked without robosuite: `slots` slots, every
-    episode starting at 0.1 * (seed % 3)."""
+    episode starting at 0.1 * (seed % 3). A command carrying a frame spec (width, height, camera) also
+    gets frames [n, height, width, 3] filled with round(100 * position) (`asked` counts such commands)."""
 
     def __init__(self, slots):
-        self.slots, self.logs, self.pos = slots, {}, {}
+        self.slots, self.logs, self.pos, self.asked = slots, {}, {}, 0
+
+    def _frames(self, spec, positions):
+        self.asked += 1
+        w, h, _ = spec
+        return np.stack([np.full((h, w, 3), round(100 * p), np.uint8) for p in positions])
 
     def round(self, commands):
         out = {}
@@ -237,7 +251,8 @@ class LinePool:
             for c in cmds:
                 if c[0] == "reset":
                     self.pos[slot] = 0.1 * (c[1] % 3)
-                    res.append((np.array([self.pos[slot]], np.float32), False))
+                    r = (np.array([self.pos[slot]], np.float32), False)
+                    res.append(r + ((self._frames(c[2], [self.pos[slot]]),) if len(c) > 2 else ()))
                 else:
                     obs = []
                     for a in c[1]:
@@ -245,7 +260,8 @@ class LinePool:
                         obs.append([self.pos[slot]])
                         if self.pos[slot] >= 1:
                             break
-                    res.append((np.array(obs, np.float32), self.pos[slot] >= 1, len(obs)))
+                    r = (np.array(obs, np.float32), self.pos[slot] >= 1, len(obs))
+                    res.append(r + ((self._frames(c[2], [o[0] for o in obs]),) if len(c) > 2 else ()))
             out[slot] = res
         return out
 
@@ -275,6 +291,29 @@ def test_runner_schedules_episodes_over_slots_and_ends_them_on_success():
     assert not short["success"].any()
 
 
+def test_runner_records_one_frame_per_executed_step_only_when_asked():
+    def plan(hist, keys):  # seed s moves 0.125 * (s + 1) per step
+        speed = 0.125 * (np.arange(hist.shape[0]) + 1)
+        return np.broadcast_to(speed[:, None, None, None], hist.shape[:2] + (6, 1)).copy()
+
+    kw = dict(n_obs=2, delay=0, n_exec=4, start=1, length=12, obs_dim=1)
+    plain_pool = LinePool(4)
+    plain = runner.run_episodes(plain_pool, plan, 2, [0, 1, 2], np.zeros((3, 20, 2), np.uint32), **kw)
+    assert "frames" not in plain and plain_pool.asked == 0  # no command asks for a frame: nothing is rendered
+    pool = LinePool(4)
+    shot = runner.run_episodes(pool, plan, 2, [0, 1, 2], np.zeros((3, 20, 2), np.uint32), frame=(5, 3, "cam"), **kw)
+    for k in plain:
+        np.testing.assert_array_equal(shot[k], plain[k])  # the episodes are the same with frames
+    for s in range(2):
+        for e, start in enumerate((0.0, 0.1, 0.2)):
+            frames = shot["frames"][s][e]
+            T = int(shot["length"][s, e])
+            assert frames.shape == (T, 3, 5, 3) and frames.dtype == np.uint8
+            # the frame after each executed step, in order (the reset frame is not one of them)
+            expected = [round(100 * (start + 0.125 * (s + 1) * (t + 1))) for t in range(T)]
+            np.testing.assert_array_equal(frames[:, 0, 0, 0], expected)
+
+
 class FakeConn:
     """A worker's end of the pipe that answers each message with the next of `replies`."""
 
@@ -289,6 +328,8 @@ class FakeConn:
 
 
 def test_pool_round_reads_every_workers_answer_before_raising():
+    from envs import render
+
     def pool_of(*conns):
         pool = runner.Pool.__new__(runner.Pool)  # the parent's side only: no processes
         pool.workers, pool.envs_per_worker, pool.restarts, pool.logs = len(conns), 1, 0, {}
@@ -301,6 +342,10 @@ def test_pool_round_reads_every_workers_answer_before_raising():
         pool.round({0: [("bogus",)], 1: [("sizes",)]})
     # worker 1's answer to that round was read: its next answer belongs to the next round
     assert pool.round({1: [("reset", 3)]}) == {1: ["obs"]}
+    gl = pool_of(FakeConn(("gl_error", "no OpenGL context for MUJOCO_GL=osmesa: ...")), FakeConn(("ok", [None])))
+    with pytest.raises(render.NoGLBackend, match="robomimic worker 0: no OpenGL context for MUJOCO_GL=osmesa"):
+        gl.round({0: [("reset", 1, (8, 8, "agentview"))], 1: [("reset", 2, (8, 8, "agentview"))]})
+    assert gl._conns[1].replies == []
 
 
 # ---------------------------------------------------------------------------------- slow: robosuite
@@ -403,3 +448,51 @@ def experiment_history(run_dir):
     """{step: seed 0's evaluation} of a run's metrics.jsonl."""
     rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
     return {r["step"]: r["per_seed"][0] for r in rows if r.get("kind") == "eval"}
+
+
+@pytest.fixture(scope="module")
+def lift_checkpoint(lift_demos, tmp_path_factory):
+    """A tiny untrained SECD policy's checkpoint on the scripted Lift demos (episodes of 10 steps, 1 worker)."""
+    import jax
+
+    from secd_jax import checkpoint, config, experiment, train
+
+    run = tmp_path_factory.mktemp("lift_run")
+    cfg = experiment.resolve_task(config.apply_overrides(config.preset("robomimic_lift"), [
+        f"task.demos={lift_demos}", f"run.out_dir={run}", "eval.num_episodes=2", "eval.episode_length=10",
+        "eval.workers=1", "policy.network.down_dims=[8,16]", "policy.network.embed_dim=8",
+        "policy.network.n_groups=4", "policy.num_candidates=2", "run.progress=false", "run.tensorboard=false"]))
+    prep = experiment.prepare(cfg, run)
+    state = train.init_states(prep.policy, cfg.train, jax.random.PRNGKey(0))
+    path = checkpoint.save(run, 0, {"state": state, "normalizers": prep.normalizers}, config=config.to_dict(cfg),
+                           is_best=True)
+    return cfg, path
+
+
+@pytest.mark.slow
+def test_robomimic_videos_are_rendered_in_the_workers(lift_checkpoint, tmp_path):
+    import dataclasses
+
+    import imageio.v3 as iio
+
+    from secd_jax import checkpoint, config, evaluate, experiment, media
+
+    cfg, path = lift_checkpoint
+    cfg = config.apply_overrides(cfg, ["run.videos=2"])
+    prep, params = experiment.trained_policy(cfg, checkpoint.load(path)[0])
+    out = media.episode_media(cfg, prep.env, prep.planner, params, tmp_path)
+    assert "video_error" not in out, out["video_error"]
+    vcfg = dataclasses.replace(cfg.eval, num_episodes=2)
+    keys = evaluate.episode_keys(vcfg)
+    plain = evaluate.make_rollout(prep.env, prep.planner, vcfg)(params, keys)
+    names = [f"episode_{i}_{'success' if plain['success'][i] else 'failure'}.mp4" for i in range(2)]
+    assert [os.path.basename(v) for v in out["videos"]] == names  # the MJX runs' names, the same episodes
+    for i, v in enumerate(out["videos"]):
+        frames = iio.imread(v)  # one frame per executed control step, at the MJX videos' size
+        assert frames.shape == (int(plain["length"][i]), 240, 320, 3) and frames.std() > 0
+        assert iio.imread(v.replace(".mp4", ".png")).ndim == 3  # its contact sheet
+    # rendering reads the simulation and never steps it: the episodes are the same with frames
+    shot = evaluate.make_rollout(prep.env, prep.planner, vcfg, record_frames=(32, 24, "agentview"))(params, keys)
+    for k in plain:
+        np.testing.assert_array_equal(shot[k], plain[k])
+    assert [f.shape for f in shot["frames"]] == [(int(n), 24, 32, 3) for n in plain["length"]]

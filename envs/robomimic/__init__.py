@@ -37,6 +37,7 @@ TASKS = {
                   ("object",) + _ARM + tuple(k.replace("robot0", "robot1") for k in _ARM)),
 }
 CONTROL_HZ = 20  # RoboMimic's control rate: every PH dataset is recorded at 20 Hz
+VIDEO_CAMERA = "agentview"  # the camera of RoboMimic's own rollout videos; every task's scene has it
 
 # task.env fields of a resolved RoboMimic task (resolve_task writes them)
 ENV_FIELDS = ("env_args", "obs_sizes", "action_size", "horizon")
@@ -70,7 +71,9 @@ class RobomimicConfig:
 class RobomimicEnv:
     """What the trainer and evaluator need of a RoboMimic env, without robosuite: name, env_args,
     obs_keys (the policy's, in order), obs_sizes, action_size, config (episode_length, ctrl_dt),
-    obs_slices(); `make_rollout` runs it (envs.robomimic.runner)."""
+    obs_slices(), video_camera; `make_rollout` runs it (envs.robomimic.runner)."""
+
+    video_camera = VIDEO_CAMERA
 
     def __init__(self, name: str, env_args: Mapping, obs_sizes: Mapping[str, int], action_size: int, horizon: int):
         from envs.robomimic import suite
@@ -98,10 +101,11 @@ class RobomimicEnv:
             i += n
         return out
 
-    def make_rollout(self, planner, cfg, *, record_qpos: bool = False, info_keys: tuple = ()):
+    def make_rollout(self, planner, cfg, *, record_qpos: bool = False, info_keys: tuple = (), record_frames=None):
         from envs.robomimic import runner
 
-        return runner.make_rollout(self, planner, cfg, record_qpos=record_qpos, info_keys=info_keys)
+        return runner.make_rollout(self, planner, cfg, record_qpos=record_qpos, info_keys=info_keys,
+                                   record_frames=record_frames)
 
     def __repr__(self) -> str:
         return f"RobomimicEnv({self.name}: {self.env_args['env_name']}, obs {self.obs_sizes}, {self.action_size}-D actions)"

@@ -24,6 +24,15 @@ survives a crashed worker: the parent logs every slot's seed and executed action
 worker resets and replays them, then the round is sent again (MuJoCo on one machine is deterministic).
 A worker that dies `MAX_RESTARTS` times in one round raises RuntimeError.
 
+Frames (`record_frames=(width, height, camera)`, what `secd_jax.media` writes as videos): robosuite
+rebuilds its model at every reset (random object sizes), so state rows alone cannot be replayed
+after the rollout as the MJX videos are; instead each worker renders its slot's scene with
+`mujoco.Renderer` on robosuite's own MjModel / MjData after every executed step (and once at the
+reset, kept only for an episode that ends there). Rendering reads the simulation and never steps it,
+so an episode plays out the same with and without frames; without `record_frames` no command asks
+for a frame and no renderer is made. A worker defaults MUJOCO_GL to egl (`envs.render.default_gl`)
+before mujoco loads; one that cannot make a GL context answers with `envs.render.NoGLBackend`.
+
 Workers are spawned, so a Python script that evaluates a RoboMimic task (experiment.run, secd eval's
 code) needs the `if __name__ == "__main__":` guard: without it every spawned worker re-runs the script
 and dies at start-up (the `secd` command line has the guard).
@@ -39,6 +48,8 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from envs import render
+
 MAX_RESTARTS = 3
 ENVS_PER_WORKER = 4  # robosuite envs per worker: ~100 MB each; more slots hide the policy call's latency
 
@@ -47,39 +58,61 @@ ENVS_PER_WORKER = 4  # robosuite envs per worker: ~100 MB each; more slots hide 
 def _worker_main(conn, env_args_json: str, obs_keys: Sequence[str], n_envs: int, expert_task: str | None) -> None:
     """A worker process: n_envs robosuite envs, built on first use, stepping the commands it is sent.
 
-    Commands (a list per message, one result each, in order):
-      ("reset", slot, seed)                       -> (obs [Do], success)
-      ("step", slot, actions [k, Da])             -> (obs [n, Do], success, n): stops at the first success
+    Commands (a list per message, one result each, in order); `frame` is None or (width, height,
+    camera): with one, reset and step also return the frames rendered after the reset / each step:
+      ("reset", slot, seed[, frame])              -> (obs [Do], success[, frames [1, H, W, 3] uint8])
+      ("step", slot, actions [k, Da][, frame])    -> (obs [n, Do], success, n[, frames [n, H, W, 3]]): stops
+                                                     at the first success
       ("replay", slot, seed, actions [N, Da])     -> None: reset, then execute every action
       ("expert", slot, seed, horizon, post)       -> one scripted-expert episode (envs.robomimic.experts)
       ("sizes", slot)                             -> {key: size} of the policy's keys (a missing key raises)
-    A command that raises sends ("error", message) instead of the results and the worker goes on.
+    A command that raises sends ("error", message) instead of the results ("gl_error" when no GL
+    context could be made for a frame) and the worker goes on.
     """
+    render.default_gl()  # before robosuite imports mujoco: the backend is fixed at that import
     from envs.robomimic import suite
 
     env_args = json.loads(env_args_json)
     envs: list[Any] = [None] * n_envs
+    renderers: list[Any] = [None] * n_envs  # per slot: (MjModel, (width, height), mujoco.Renderer)
 
     def env(slot):
         if envs[slot] is None:
             envs[slot] = suite.make_env(env_args)
         return envs[slot]
 
+    def frame(slot, e, spec) -> np.ndarray:
+        """[H, W, 3] of slot's scene; a renderer per model (robosuite's hard reset makes a new one)."""
+        width, height, camera = spec
+        model, cached = e.sim.model._model, renderers[slot]
+        if cached is None or cached[0] is not model or cached[1] != (width, height):
+            if cached is not None:
+                cached[2].close()
+                renderers[slot] = None
+            renderers[slot] = cached = (model, (width, height), render.make_renderer(model, width, height))
+        return render.render_frame(cached[2], e.sim.data._data, camera)
+
     def run(cmd):
         kind, slot = cmd[0], cmd[1]
         e = env(slot)
         if kind == "reset":
             raw = suite.reset(e, cmd[2])
-            return suite.flat_obs(raw, obs_keys), bool(e._check_success())
+            out = (suite.flat_obs(raw, obs_keys), bool(e._check_success()))
+            spec = cmd[3] if len(cmd) > 3 else None
+            return out if spec is None else out + (frame(slot, e, spec)[None],)
         if kind == "step":
-            obs, success = [], False
+            spec = cmd[3] if len(cmd) > 3 else None
+            obs, frames, success = [], [], False
             for a in cmd[2]:
                 raw, _, _, _ = e.step(np.asarray(a, np.float64))
                 obs.append(suite.flat_obs(raw, obs_keys))
+                if spec is not None:
+                    frames.append(frame(slot, e, spec))
                 success = bool(e._check_success())
                 if success:
                     break
-            return np.stack(obs), success, len(obs)
+            out = (np.stack(obs), success, len(obs))
+            return out if spec is None else out + (np.stack(frames),)
         if kind == "replay":
             suite.reset(e, cmd[2])
             for a in cmd[3]:
@@ -93,17 +126,24 @@ def _worker_main(conn, env_args_json: str, obs_keys: Sequence[str], n_envs: int,
             return suite.obs_sizes(suite.reset(e, 0), obs_keys, f"robosuite env {env_args['env_name']!r}")
         raise ValueError(f"unknown worker command {kind!r}")
 
-    while True:
-        try:
-            msg = conn.recv()
-        except EOFError:
-            return
-        if msg is None:
-            return
-        try:
-            conn.send(("ok", [run(c) for c in msg]))
-        except Exception as exc:  # a bad input: report it, keep the worker
-            conn.send(("error", f"{type(exc).__name__}: {exc}"))
+    try:
+        while True:
+            try:
+                msg = conn.recv()
+            except EOFError:
+                return
+            if msg is None:
+                return
+            try:
+                conn.send(("ok", [run(c) for c in msg]))
+            except render.NoGLBackend as exc:  # the parent tells this apart: the run goes on without videos
+                conn.send(("gl_error", str(exc)))
+            except Exception as exc:  # a bad input: report it, keep the worker
+                conn.send(("error", f"{type(exc).__name__}: {exc}"))
+    finally:  # free the GL contexts while EGL is loaded (at interpreter exit their finalisers find it gone)
+        for cached in renderers:
+            if cached is not None:
+                cached[2].close()
 
 
 class Pool:
@@ -170,8 +210,8 @@ class Pool:
         pending = dict(per_worker)
         results: dict[int, list[Any]] = {slot: [] for slot in commands}
         tries = {w: 0 for w in pending}
-        errors: list[str] = []  # raised once every sent worker has answered: an answer left in a pipe
-        while pending:          # would be read as the reply to the next round
+        errors: list[tuple[str, str]] = []  # raised once every sent worker has answered: an answer left in a
+        while pending:                      # pipe would be read as the reply to the next round
             sent = []
             for w, items in pending.items():
                 msg = [(c[0], slot % self.envs_per_worker, *c[1:]) for slot, c in items]
@@ -188,7 +228,7 @@ class Pool:
                     failed.append(w)
                     continue
                 if status != "ok":
-                    errors.append(f"robomimic worker {w}: {out}")
+                    errors.append((status, f"robomimic worker {w}: {out}"))
                     continue
                 for (slot, _), r in zip(pending[w], out):
                     results[slot].append(r)
@@ -196,7 +236,10 @@ class Pool:
             for w in done:
                 del pending[w]
             if errors:
-                raise RuntimeError("; ".join(errors))
+                gl = [m for status, m in errors if status == "gl_error"]
+                if gl:
+                    raise render.NoGLBackend(gl[0])
+                raise RuntimeError("; ".join(m for _, m in errors))
             for w in failed:
                 tries[w] += 1
                 if tries[w] > MAX_RESTARTS:
@@ -231,13 +274,18 @@ def worker_count(requested: int | None) -> int:
 def shared_pool(env, workers: int | None, min_slots: int = 1, n_seeds: int = 1) -> Pool:
     """The process-wide pool of `env` (an envs.robomimic.RobomimicEnv) with `workers` workers (None: every
     core), built once and reused by every evaluation of the run; envs per worker grow to hold at
-    least `min_slots` slots, up to ENVS_PER_WORKER, and always at least one slot per seed."""
+    least `min_slots` slots, up to ENVS_PER_WORKER, and always at least one slot per seed. A live pool
+    with at least that many envs per worker serves a smaller call (a run's videos, diagnose's re-runs)
+    instead of a second set of processes; one with fewer is closed and replaced by a larger one."""
     n = worker_count(workers)
     per = max(-(-n_seeds // n), min(ENVS_PER_WORKER, -(-min_slots // n)), 1)
-    key = (env.env_args_json, env.obs_keys, n, per)
-    if key not in _POOLS:
-        _POOLS[key] = Pool(env.env_args, env.obs_keys, n, per)
-    return _POOLS[key]
+    key = (env.env_args_json, env.obs_keys, n)
+    pool = _POOLS.get(key)
+    if pool is None or pool.envs_per_worker < per:
+        if pool is not None:
+            pool.close()
+        pool = _POOLS[key] = Pool(env.env_args, env.obs_keys, n, per)
+    return pool
 
 
 # --------------------------------------------------------------------------------------- rollout
@@ -247,18 +295,23 @@ def episode_seeds(keys) -> list[int]:
     return [int(a) << 32 | int(b) for a, b in k[:, :2]]
 
 
-def make_rollout(env, planner, cfg, *, record_qpos: bool = False, info_keys: tuple = ()) -> Callable:
+def make_rollout(env, planner, cfg, *, record_qpos: bool = False, info_keys: tuple = (),
+                 record_frames: tuple[int, int, str] | None = None) -> Callable:
     """The host twin of `secd_jax.evaluate.make_rollout` for a RobomimicEnv: rollout(params, keys [E, 2])
     -> success [E] bool, length [E] int32, policy_calls [E] int32, obs_min / obs_max [E, Do]; its
     `.over_seeds(params [S, ...], keys)` returns [S, E, ...] for every seed in one pass, and `.delay` is
-    `latency.resolve`'s record. info_keys: none apply (no conveyor); record_qpos is refused (no
-    RoboMimic videos: rendering the robosuite scene is not wired)."""
+    `latency.resolve`'s record. info_keys: none apply (no conveyor). record_frames (width, height,
+    camera): also `frames`, per episode [T, H, W, 3] uint8 rendered by the workers after each of its T
+    executed steps (a list, [S][E] from over_seeds; an episode that ends at its reset gets its reset
+    frame). record_qpos is refused: robosuite's state rows do not replay without each episode's own
+    model, so videos come from record_frames."""
     import jax
 
     from secd_jax import latency
 
     if record_qpos:
-        raise ValueError("videos of RoboMimic rollouts are not supported; set run.videos=0")
+        raise ValueError("RoboMimic rollouts record no state rows (robosuite rebuilds its model at every reset, so "
+                         "they would not replay); ask for rendered frames with record_frames=(width, height, camera)")
     if getattr(planner, "step_fn", None) is not None or getattr(planner, "to_env_action", None) is not None:
         raise ValueError("the RoboMimic runner executes a policy's chunks as the dataset's own actions (no scripted "
                          "planner, task.action_repr='delta')")
@@ -284,7 +337,7 @@ def make_rollout(env, planner, cfg, *, record_qpos: bool = False, info_keys: tup
         pool = shared_pool(env, workers, min_slots=n_seeds * n_eps, n_seeds=n_seeds)
         return run_episodes(pool, lambda hist, k: np.asarray(plan(params, hist, None, k)[0]), n_seeds,
                             episode_seeds(keys), chunk_keys(keys), n_obs=n_obs, delay=delay, n_exec=n_exec,
-                            start=start, length=length, obs_dim=env.observation_size)
+                            start=start, length=length, obs_dim=env.observation_size, frame=record_frames)
 
     def rollout(params, keys):
         out = over_seeds(jax.tree.map(lambda x: x[None], params), keys)
@@ -296,11 +349,15 @@ def make_rollout(env, planner, cfg, *, record_qpos: bool = False, info_keys: tup
 
 
 def run_episodes(pool: Pool, plan: Callable, n_seeds: int, seeds: Sequence[int], chunk_keys: np.ndarray, *,
-                 n_obs: int, delay: int, n_exec: int, start: int, length: int, obs_dim: int) -> dict[str, np.ndarray]:
+                 n_obs: int, delay: int, n_exec: int, start: int, length: int, obs_dim: int,
+                 frame: tuple[int, int, str] | None = None) -> dict[str, Any]:
     """Every (seed s, episode e) through the pool; plan(hist [S, B, n_obs, Do], keys [S, B, 2]) ->
     chunks [S, B, H, Da] is called once per chunk boundary for all slots (B per seed; a slot without an
-    episode plans from a stale history and its chunk is dropped). Returns [S, E] results."""
+    episode plans from a stale history and its chunk is dropped). Returns [S, E] results; with `frame`
+    (width, height, camera) every reset and step command asks for frames and "frames" [S][E] holds each
+    episode's [T, H, W, 3] (its reset frame alone when T is 0)."""
     n_eps = len(seeds)
+    ask = () if frame is None else (tuple(frame),)  # appended to reset / step commands: nothing when None
     if pool.slots < n_seeds:
         raise ValueError(f"a pool of {pool.slots} slots cannot hold one episode of each of {n_seeds} seeds")
     per_seed = min(pool.slots // n_seeds, n_eps)
@@ -317,11 +374,17 @@ def run_episodes(pool: Pool, plan: Callable, n_seeds: int, seeds: Sequence[int],
     lo, hi = np.zeros((n_seeds, per_seed, obs_dim), np.float32), np.zeros((n_seeds, per_seed, obs_dim), np.float32)
     slot_of = lambda s, b: s * per_seed + b
     pool.logs.clear()
+    if frame is not None:
+        out["frames"] = [[None] * n_eps for _ in range(n_seeds)]
+        shots: dict[tuple[int, int], list[np.ndarray]] = {}  # (s, b) -> [reset frame, step frames ...]
 
     def finish(s, b, success):
         e = job[s, b]
         out["success"][s, e], out["length"][s, e], out["policy_calls"][s, e] = success, steps[s, b], calls[s, b]
         out["obs_min"][s, e], out["obs_max"][s, e] = lo[s, b], hi[s, b]
+        if frame is not None:  # one frame per executed step, as the MJX videos replay one state row per step
+            f = shots.pop((s, b))
+            out["frames"][s][e] = np.concatenate(f[1:] if len(f) > 1 else f)
         job[s, b] = -1
         pool.logs.pop(slot_of(s, b), None)
 
@@ -332,11 +395,13 @@ def run_episodes(pool: Pool, plan: Callable, n_seeds: int, seeds: Sequence[int],
             for b in range(per_seed):
                 if job[s, b] < 0 and queue[s]:
                     job[s, b] = queue[s].pop(0)
-                    resets[slot_of(s, b)] = [("reset", seeds[job[s, b]])]
+                    resets[slot_of(s, b)] = [("reset", seeds[job[s, b]], *ask)]
         if resets:
             res = pool.round(resets)
-            for slot, [(obs, success)] in res.items():
+            for slot, [(obs, success, *shot)] in res.items():
                 s, b = divmod(slot, per_seed)
+                if frame is not None:
+                    shots[s, b] = list(shot)
                 hist[s, b] = obs
                 lo[s, b] = hi[s, b] = obs
                 steps[s, b] = calls[s, b] = 0
@@ -356,11 +421,13 @@ def run_episodes(pool: Pool, plan: Callable, n_seeds: int, seeds: Sequence[int],
         steps_cmd = {}
         for s, b in zip(*np.nonzero(live)):
             k = min(n_exec, length - int(steps[s, b]))
-            steps_cmd[slot_of(s, b)] = [("step", actions[s, b, :k])]
+            steps_cmd[slot_of(s, b)] = [("step", actions[s, b, :k], *ask)]
             calls[s, b] += 1
         res = pool.round(steps_cmd)
-        for slot, [(obs, success, n)] in res.items():
+        for slot, [(obs, success, n, *shot)] in res.items():
             s, b = divmod(slot, per_seed)
+            if frame is not None:
+                shots[s, b].extend(shot)
             pool.logs[slot][1].append(np.asarray(actions[s, b, :n]))
             hist[s, b] = np.concatenate([hist[s, b], obs], 0)[-n_hist:]
             lo[s, b] = np.minimum(lo[s, b], obs.min(0))
