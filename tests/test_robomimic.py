@@ -314,6 +314,28 @@ def test_runner_records_one_frame_per_executed_step_only_when_asked():
             np.testing.assert_array_equal(frames[:, 0, 0, 0], expected)
 
 
+def test_shared_pool_serves_smaller_calls_from_the_live_pool(monkeypatch):
+    made = []
+
+    class CountingPool:
+        def __init__(self, env_args, obs_keys, workers, per):
+            self.workers, self.envs_per_worker, self.closed = workers, per, False
+            made.append(self)
+
+        def close(self):
+            self.closed = True
+
+    monkeypatch.setattr(runner, "Pool", CountingPool)
+    monkeypatch.setattr(runner, "_POOLS", {})
+    env = robomimic.RobomimicEnv("robomimic/lift", OLD_PH_ENV_ARGS, LIFT_OBS, 7, 400)
+    big = runner.shared_pool(env, 2, min_slots=100)  # an evaluation: 4 envs per worker
+    assert big.envs_per_worker == 4
+    assert runner.shared_pool(env, 2, min_slots=2) is big  # a run's 2 videos: no second set of processes
+    small = runner.shared_pool(env, 1, min_slots=1)  # another worker count is another pool
+    assert small is not big and runner.shared_pool(env, 1, min_slots=8) is not small and small.closed
+    assert len(made) == 3 and not big.closed
+
+
 class FakeConn:
     """A worker's end of the pipe that answers each message with the next of `replies`."""
 
