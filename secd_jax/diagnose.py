@@ -25,6 +25,15 @@ Each diagnostic is a function that returns a JSON-serialisable dict:
 
 State rows everywhere are the evaluator's / demo writer's layout concat(qpos, qvel, mocap_pos) [S];
 the qpos layout is that of `envs.gripper` (robot 8, then 7 per cup).
+
+RoboMimic checkpoints (`robomimic/<task>`, an env simulated on the host: `evaluate.host_simulated`)
+take the same path with switches where the simulator matters: the closed-loop evaluation (success,
+the observation range monitor) runs in the runner's robosuite workers; the demo replay, the recorded
+observations against robosuite's observation of each recorded state and the normaliser round trip run
+there too, every demo in its own model (its model_file); contact sheets re-run the failing episodes
+with the workers rendering. The open-loop error, the multimodality and the learning curves need no
+simulator. Expert parity (an MJX harness comparison) is skipped, and the Cup Place phase and placement
+classifications give counts only; `report["skipped"]` names each such section with its reason.
 """
 
 from __future__ import annotations
@@ -41,6 +50,12 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+# robosuite steps with lite physics: the observation a step returns reads the kinematics from before its
+# last physics substep, while observing a restored state forwards it first. So a RoboMimic file's
+# recorded obs and robosuite's obs of the recorded state differ by one substep (2 ms) of motion (a few
+# 1e-4 on the scripted Lift demos); data_consistency compares them within this bound, far below what a
+# field in the wrong order or units gives.
+HOST_STATE_OBS_TOL = 1e-2
 # Cup Place phase thresholds (metres / R_zz), see `failure_phases`.
 LIFT_HEIGHT = 0.02  # the cup counts as lifted once its centre is this far above its resting height
 UPRIGHT_RZZ = 0.95  # the success predicate's uprightness bound
@@ -279,54 +294,55 @@ def restore_reset_state(env, template, state_row, setpoint=None):
 
 
 def _env_meta(env, meta: Mapping[str, Any]) -> list[str]:
-    """Fields of env.config that differ from a demo file's env_args['env_kwargs'] (JSON-normalised)."""
-    mine = json.loads(json.dumps(dataclasses.asdict(env.config)))
+    """Fields of env.config that differ from a demo file's env_args['env_kwargs'] (JSON-normalised); for
+    a RoboMimic env, its env_args' env_kwargs (read from its dataset by resolve_task) against the file's,
+    and 'env_name' when the two name different robosuite envs."""
+    from secd_jax import evaluate
+
+    if evaluate.host_simulated(env):
+        diff = [] if meta.get("env_name") == env.env_args.get("env_name") else ["env_name"]
+        mine = json.loads(json.dumps(env.env_args.get("env_kwargs", {})))
+    else:
+        diff, mine = [], json.loads(json.dumps(dataclasses.asdict(env.config)))
     theirs = json.loads(json.dumps(meta.get("env_kwargs", {})))
-    return sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k))
+    return diff + sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k))
 
 
 # ------------------------------------------------------------------------------------- demo replay
-def replay_demos(env, demos_path, *, episodes: int = 8, tol: float = 1e-3) -> dict[str, Any]:
+def replay_demos(env, demos_path, *, episodes: int = 8, tol: float = 1e-3, workers: int | None = None) -> dict[str, Any]:
     """Replay the recorded actions of the first `episodes` demos open loop from each demo's first state.
 
-    The simulator is restored to row 0 of `states` (qpos, qvel, mocap_pos) with the controller state a
-    reset leaves (`restore_reset_state`); the recorded actions [T, Da] are then stepped through
-    `env.step` in one jit(vmap(scan)). Per episode: max |replayed obs - recorded obs| over the T recorded
-    observations (overall and per field), the first step whose error exceeds `tol`, max |replayed qpos -
-    recorded qpos| and whether the replay succeeds too (success latched by the T-th step, as in the
-    recording).
+    MJX envs: the simulator is restored to row 0 of `states` (qpos, qvel, mocap_pos) with the
+    controller state a reset leaves (`restore_reset_state`); the recorded actions [T, Da] are then
+    stepped through `env.step` in one jit(vmap(scan)). RoboMimic (a host-simulated env): each demo is
+    loaded in its own model (its model_file attribute: robosuite draws object sizes per episode) at
+    its flat MuJoCo state row 0 (time, qpos, qvel), RoboMimic's reset_to, and stepped by the runner's
+    workers (`workers` of them; `envs.robomimic.demos.replay_observed`). Per episode: max |replayed
+    obs - recorded obs| over the T recorded observations (overall and per field), the first step whose
+    error exceeds `tol`, max |replayed qpos - recorded qpos| and whether the replay succeeds too
+    (success at the T-th step, latched in MJX, as in the recording).
 
     An exact replay shows the simulator is deterministic and the recorded actions are in the units
     `env.step` takes; a replay that drifts slowly is physics / batch-size round-off amplified by
     contacts; one that fails from step 1 means the actions were scaled or ordered differently.
-    `limitation` says what restoration could not reproduce. The TCP set-point comes from the file's
-    obs/tcp_setpoint where it is recorded (else the TCP position, exact at a reset); the actuator targets
-    and the last gripper command are set as a reset leaves them, which is exact only when row 0 is a
-    reset state (`first_state_reset_error` ~ 0, true for files written by `envs.demos.generate`).
+    `limitation` says what restoration could not reproduce. MJX: the TCP set-point comes from the
+    file's obs/tcp_setpoint where it is recorded (else the TCP position, exact at a reset); the actuator
+    targets and the last gripper command are set as a reset leaves them, which is exact only when row 0
+    is a reset state (`first_state_reset_error` ~ 0, true for files written by `envs.demos.generate`;
+    None for RoboMimic, whose state rows are the whole simulator state).
     """
-    import jax
-    import jax.numpy as jnp
-
-    from envs import base
+    from secd_jax import evaluate
     from secd_jax.data.episodes import read_robomimic_hdf5
 
+    host = evaluate.host_simulated(env)
     f = read_robomimic_hdf5(str(demos_path))
     eps = f["demos"][:episodes]
     if not eps:
         raise ValueError(f"{demos_path} holds no demos")
     if any(e["states"] is None for e in eps):
         raise ValueError(f"{demos_path}: demos without 'states' cannot be replayed")
-    layout = _layout(env)
-    nq = layout["qpos"]
-    meta_layout = f["env_args"].get("state_layout")
-    if meta_layout is not None and dict(meta_layout) != layout:
-        raise ValueError(f"{demos_path}: state_layout {meta_layout} does not match {env.name}'s {layout}")
     lengths = np.array([len(e["actions"]) for e in eps])
     t_max = int(lengths.max())
-    rows = np.stack([e["states"][0] for e in eps])
-    actions = np.zeros((len(eps), t_max, env.action_size), np.float32)
-    for i, e in enumerate(eps):
-        actions[i, :lengths[i]] = e["actions"]
     slices = env.obs_slices()
     # fields of the env's observation that the file records (an older file may lack some)
     common = [k for k in env.obs_keys if all(k in e["obs"] for e in eps)]
@@ -335,6 +351,65 @@ def replay_demos(env, demos_path, *, episodes: int = 8, tol: float = 1e-3) -> di
     for i, e in enumerate(eps):
         for k in common:
             rec[i, :lengths[i], slices[k]] = e["obs"][k]
+    if host:
+        replayed, succ, qpos, rec_qpos, restoration, limitation, reset_err = _replay_host(
+            env, demos_path, f["names"][:len(eps)], eps, workers)
+    else:
+        replayed, succ, qpos, rec_qpos, restoration, limitation, reset_err = _replay_mjx(env, f, eps, common, lengths)
+    cols = np.concatenate([np.arange(slices[k].start, slices[k].stop) for k in common])
+    per_ep = []
+    for i, e in enumerate(eps):
+        T = int(lengths[i])
+        err = np.abs(np.asarray(replayed[i][:T], np.float64) - rec[i, :T])
+        step_err = err[:, cols].max(-1)
+        over = np.flatnonzero(step_err > tol)
+        # recorded state row t (t >= 1) is the state after action t - 1: replayed qpos[t - 1]
+        q_err = np.abs(np.asarray(qpos[i][:T - 1], np.float64) - rec_qpos[i][1:T])
+        per_ep.append({
+            "episode": i, "steps": T,
+            "max_abs_obs_error": float(err[:, cols].max()),
+            "per_field_max_abs": {k: float(err[:, slices[k]].max()) for k in common},
+            "first_step_over_tol": int(over[0]) if over.size else None,
+            "max_abs_qpos_error": float(q_err.max()) if T > 1 else 0.0,
+            "recorded_success": bool(np.asarray(e["rewards"])[-1] > 0),
+            "replay_success": bool(succ[i][T - 1]),
+            "first_state_reset_error": reset_err[i],
+        })
+    if missing:
+        limitation += f" The file does not record the env's observation field(s) {missing}: not compared."
+    n_ok = sum(p["replay_success"] for p in per_ep)
+    return _py({
+        "demos": str(demos_path), "episodes": len(eps), "tol": tol,
+        "max_abs_obs_error": max(p["max_abs_obs_error"] for p in per_ep),
+        # velocities react most to contact round-off; positions say whether the replay went elsewhere
+        "max_abs_obs_error_without_velocities": max(
+            max((v for k, v in p["per_field_max_abs"].items() if not k.endswith("_vel")), default=0.0) for p in per_ep),
+        "replay_successes": n_ok, "recorded_successes": sum(p["recorded_success"] for p in per_ep),
+        "exact_within_tol": all(p["first_step_over_tol"] is None for p in per_ep),
+        "restoration": restoration,
+        "fields_compared": common, "fields_missing_in_file": missing,
+        "limitation": limitation, "per_episode": per_ep,
+    })
+
+
+def _replay_mjx(env, f, eps, common, lengths):
+    """replay_demos' MJX replay: (replayed obs before each action [E][T, Do], success [E][T], qpos after
+    each action [E][T, nq], recorded qpos [E][T, nq], restoration, limitation, reset errors [E])."""
+    import jax
+    import jax.numpy as jnp
+
+    from envs import base
+
+    layout = _layout(env)
+    nq = layout["qpos"]
+    meta_layout = f["env_args"].get("state_layout")
+    if meta_layout is not None and dict(meta_layout) != layout:
+        raise ValueError(f"{f['metadata']['path']}: state_layout {meta_layout} does not match {env.name}'s {layout}")
+    t_max = int(lengths.max())
+    rows = np.stack([e["states"][0] for e in eps])
+    actions = np.zeros((len(eps), t_max, env.action_size), np.float32)
+    for i, e in enumerate(eps):
+        actions[i, :lengths[i]] = e["actions"]
     reset_err = [reset_convention_error(env, r) for r in rows]
     from_file = SETPOINT_KEY in common
     setpoints = np.stack([e["obs"][SETPOINT_KEY][0] for e in eps]) if from_file else rows[:, :3]
@@ -355,25 +430,7 @@ def replay_demos(env, demos_path, *, episodes: int = 8, tol: float = 1e-3) -> di
         jnp.asarray(rows), jnp.asarray(setpoints, jnp.float32), jnp.asarray(actions)))
     # replayed obs before action t: obs0 for t = 0, then the obs after action t - 1
     replayed = np.concatenate([obs0[:, None], obs[:, :-1]], 1)
-    cols = np.concatenate([np.arange(slices[k].start, slices[k].stop) for k in common])
-    per_ep = []
-    for i, e in enumerate(eps):
-        T = int(lengths[i])
-        err = np.abs(replayed[i, :T].astype(np.float64) - rec[i, :T])
-        step_err = err[:, cols].max(-1)
-        over = np.flatnonzero(step_err > tol)
-        # recorded state row t (t >= 1) is the state after action t - 1: replayed qpos[t - 1]
-        q_err = np.abs(qpos[i, :T - 1].astype(np.float64) - np.asarray(e["states"])[1:T, :nq])
-        per_ep.append({
-            "episode": i, "steps": T,
-            "max_abs_obs_error": float(err[:, cols].max()),
-            "per_field_max_abs": {k: float(err[:, slices[k]].max()) for k in common},
-            "first_step_over_tol": int(over[0]) if over.size else None,
-            "max_abs_qpos_error": float(q_err.max()) if T > 1 else 0.0,
-            "recorded_success": bool(np.asarray(e["rewards"])[-1] > 0),
-            "replay_success": bool(succ[i, T - 1]),
-            "first_state_reset_error": reset_err[i],
-        })
+    rec_qpos = [np.asarray(e["states"])[:, :nq] for e in eps]
     limitation = ("info['rng'] (the expert's per-episode randomisation) is not in the file; it does not "
                   "affect replaying recorded actions.")
     if not from_file:
@@ -383,22 +440,30 @@ def replay_demos(env, demos_path, *, episodes: int = 8, tol: float = 1e-3) -> di
         limitation += (" Row 0 of some demos is not a reset state: their actuator targets (ctrl) and last "
                        "gripper command were set as a reset leaves them, so their replay starts from a different "
                        "controller state than the recording (see first_state_reset_error).")
-    if missing:
-        limitation += f" The file does not record the env's observation field(s) {missing}: not compared."
-    n_ok = sum(p["replay_success"] for p in per_ep)
-    return _py({
-        "demos": str(demos_path), "episodes": len(eps), "tol": tol,
-        "max_abs_obs_error": max(p["max_abs_obs_error"] for p in per_ep),
-        # velocities react most to contact round-off; positions say whether the replay went elsewhere
-        "max_abs_obs_error_without_velocities": max(
-            max(v for k, v in p["per_field_max_abs"].items() if not k.endswith("_vel")) for p in per_ep),
-        "replay_successes": n_ok, "recorded_successes": sum(p["recorded_success"] for p in per_ep),
-        "exact_within_tol": all(p["first_step_over_tol"] is None for p in per_ep),
-        "restoration": ("first state row; set-point " + (f"from obs/{SETPOINT_KEY}[0]" if from_file else "= TCP position")
-                        + ", ctrl = home_ctrl(set-point), grip = 0 (as reset leaves them); goal from mocap_pos"),
-        "fields_compared": common, "fields_missing_in_file": missing,
-        "limitation": limitation, "per_episode": per_ep,
-    })
+    restoration = ("first state row; set-point " + (f"from obs/{SETPOINT_KEY}[0]" if from_file else "= TCP position")
+                   + ", ctrl = home_ctrl(set-point), grip = 0 (as reset leaves them); goal from mocap_pos")
+    return replayed, succ, qpos, rec_qpos, restoration, limitation, reset_err
+
+
+def _replay_host(env, demos_path, names, eps, workers):
+    """replay_demos' RoboMimic replay in the runner's workers (same returns as _replay_mjx)."""
+    from envs.robomimic import demos as rdemos, runner
+
+    models = rdemos.model_files(demos_path, names)
+    got = runner.run_commands(env, [("replay_demo", m, e["states"], e["actions"]) for m, e in zip(models, eps)],
+                              workers)
+    # a flat robosuite state row is (time, qpos, qvel)
+    rec_qpos = [np.asarray(e["states"])[:, 1:1 + g["qpos"].shape[1]] for e, g in zip(eps, got)]
+    limitation = ("The controllers' state is not in the state rows: they are rebuilt at the restored joints as a "
+                  "reset builds them (suite.restore_state), exact when row 0 is a reset state, as in RoboMimic's and "
+                  "`secd demos`' files.")
+    unmodelled = [i for i, m in enumerate(models) if not m]
+    if unmodelled:
+        limitation += (f" Demos {unmodelled} have no model_file attribute: they were restored in the model of a "
+                       "fresh reset, whose object sizes may differ from the recording's.")
+    restoration = "each demo's own model (model_file) at its first flat state row (time, qpos, qvel), RoboMimic's reset_to"
+    return ([g["obs"] for g in got], [g["success"] for g in got], [g["qpos"] for g in got], rec_qpos, restoration,
+            limitation, [None] * len(eps))
 
 
 # -------------------------------------------------------------------------------- data consistency
@@ -423,64 +488,14 @@ def _setpoint_checks(env, eps: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     return out
 
 
-def data_consistency(env, demos_path, obs_keys: Sequence[str], *, dataset_obs_keys: Sequence[str] | None = None,
-                     normalizers: Mapping[str, Any] | None = None, episodes: int = 8, tol: float = 1e-5
-                     ) -> dict[str, Any]:
-    """Observation field order and content across the demo file, the dataset and the env.
-
-    obs_keys: the fields the POLICY sees, in its order (the planner feeds the env observation's columns
-    `experiment.obs_indices(env, obs_keys)`); dataset_obs_keys: the order the training dataset was
-    built with (`load_dataset(path, obs_keys=...)`, default obs_keys): the two must give the same
-    columns. Checks, for the first `episodes` demos:
-      orders       env_args['obs_keys'], each demo's obs group names (HDF5 lists them alphabetically:
-                   reported, compared as sets), the dataset's keys and the env's `obs_slices()`;
-      fields       recorded obs/<key>[t] vs `env.obs_dict` of the recorded state row t, field by field,
-                   and the env's flat observation sliced by `obs_slices()` (catches a flat order that
-                   differs from obs_sizes);
-      setpoint     for envs that observe their TCP set-point (controller state, not in the state rows):
-                   the recorded one is used for the fields above and checked against the controller's
-                   update sp[t+1] = clip(sp[t] + action_scale * dpos[t]) (the action scale, from the file
-                   alone) and, as a warning, against the reset convention at row 0;
-      dataset      the dataset's state vector of every frame vs the policy's columns of the env
-                   observation computed from the recorded states;
-      env_config   env_args['env_kwargs'] vs the env's config (demos from another task setting);
-      normalizers  (if given) their widths and `unnormalize(normalize(x)) == x` on the dataset within a
-                   float32 bound (4 eps (|x| + |offset / scale|) per element).
-    `ok` is True when every check passes; `mismatches` lists the failures in words, `warnings` what is
-    unusual but not wrong.
-    """
+def _mjx_state_obs(env, eps, rows, present, mismatches, warnings, tol):
+    """data_consistency's MJX half: (the env's obs dict {key: [N, size]} and flat obs [N, Do] of every
+    recorded state row [N, S] (one jit(vmap)), the set-point report or None); appends to mismatches /
+    warnings."""
     import jax
     import jax.numpy as jnp
 
-    from secd_jax import data as data_lib, experiment, normalizer
-    from secd_jax.data.episodes import read_robomimic_hdf5
-
-    obs_keys = tuple(obs_keys)
-    ds_keys = tuple(obs_keys if dataset_obs_keys is None else dataset_obs_keys)
-    f = read_robomimic_hdf5(str(demos_path))
-    meta, eps = f["env_args"], f["demos"][:episodes]
-    slices = env.obs_slices()
-    mismatches: list[str] = []
-    warnings: list[str] = []
-    file_keys = list(meta.get("obs_keys", []))
-    group_keys = [list(e["obs"]) for e in eps]
-    if file_keys and file_keys != list(env.obs_keys):
-        mismatches.append(f"file env_args obs_keys {file_keys} != env obs order {list(env.obs_keys)}")
-    for i, g in enumerate(group_keys):
-        if set(g) != set(env.obs_keys):
-            mismatches.append(f"demo {i} obs groups {sorted(g)} != env fields {sorted(env.obs_keys)}")
-    for k, n in meta.get("obs_sizes", {}).items():
-        if k in env.obs_sizes and int(n) != env.obs_sizes[k]:
-            mismatches.append(f"file obs_sizes[{k}] = {n} but the env's is {env.obs_sizes[k]}")
-    config_diff = _env_meta(env, meta)
-    if config_diff:
-        mismatches.append(f"demo env config differs from the env's in {config_diff}")
-
-    # recorded obs vs the env's observation of the recorded states (no physics: obs are functions of state)
-    layout = _layout(env)
-    present = [k for k in env.obs_keys if all(k in e["obs"] for e in eps)]
-    rows = np.concatenate([np.asarray(e["states"]) for e in eps])  # every checked frame: one call, one compile
-    q, v, m = (jnp.asarray(a, jnp.float32) for a in _split_state(rows, layout))
+    q, v, m = (jnp.asarray(a, jnp.float32) for a in _split_state(rows, _layout(env)))
     setpoint_report = None
     sp = q[:, :3]
     if "setpoint" in _obs_args(env):
@@ -502,6 +517,93 @@ def data_consistency(env, demos_path, obs_keys: Sequence[str], *, dataset_obs_ke
     flat_fn = jax.jit(jax.vmap(lambda q, v, m, s: _flat_obs(env, _obs_fields(env, q, v, m, s))))
     fields = jax.device_get(fields_fn(q, v, m, sp))
     flat = np.asarray(flat_fn(q, v, m, sp))
+    return fields, flat, setpoint_report
+
+
+def _host_state_obs(env, demos_path, names, eps, workers, warnings):
+    """data_consistency's RoboMimic half: robosuite's observation ({key: [N, size]}, flat [N, Do]) at every
+    recorded flat state, each demo in its own model, in the runner's workers."""
+    from envs.robomimic import demos as rdemos, runner
+
+    models = rdemos.model_files(demos_path, names)
+    unmodelled = [i for i, m in enumerate(models) if not m]
+    if unmodelled:
+        warnings.append(f"demos {unmodelled} have no model_file attribute: their states were observed in the model "
+                        "of a fresh reset, whose object sizes may differ from the recording's")
+    got = runner.run_commands(env, [("observe", m, e["states"]) for m, e in zip(models, eps)], workers)
+    return ({k: np.concatenate([g[0][k] for g in got]) for k in env.obs_keys}, np.concatenate([g[1] for g in got]))
+
+
+def data_consistency(env, demos_path, obs_keys: Sequence[str], *, dataset_obs_keys: Sequence[str] | None = None,
+                     normalizers: Mapping[str, Any] | None = None, episodes: int = 8, tol: float = 1e-5,
+                     workers: int | None = None) -> dict[str, Any]:
+    """Observation field order and content across the demo file, the dataset and the env.
+
+    obs_keys: the fields the POLICY sees, in its order (the planner feeds the env observation's columns
+    `experiment.obs_indices(env, obs_keys)`); dataset_obs_keys: the order the training dataset was
+    built with (`load_dataset(path, obs_keys=...)`, default obs_keys): the two must give the same
+    columns. Checks, for the first `episodes` demos:
+      orders       env_args['obs_keys'], each demo's obs group names (HDF5 lists them alphabetically:
+                   reported, compared as sets; a RoboMimic file records every low-dim key robosuite
+                   gives, so there the policy's keys must be among them), the dataset's keys and the
+                   env's `obs_slices()`;
+      fields       recorded obs/<key>[t] vs `env.obs_dict` of the recorded state row t, field by field,
+                   and the env's flat observation sliced by `obs_slices()` (catches a flat order that
+                   differs from obs_sizes); RoboMimic: robosuite's observation at the recorded flat
+                   state, each demo in its own model, computed in the runner's `workers`
+                   (`envs.robomimic.demos.observe_states`);
+      setpoint     for envs that observe their TCP set-point (controller state, not in the state rows):
+                   the recorded one is used for the fields above and checked against the controller's
+                   update sp[t+1] = clip(sp[t] + action_scale * dpos[t]) (the action scale, from the file
+                   alone) and, as a warning, against the reset convention at row 0;
+      dataset      the dataset's state vector of every frame vs the policy's columns of the env
+                   observation computed from the recorded states;
+      env_config   env_args['env_kwargs'] vs the env's config (demos from another task setting; RoboMimic:
+                   vs the env_args the run was resolved with);
+      normalizers  (if given) their widths and `unnormalize(normalize(x)) == x` on the dataset within a
+                   float32 bound (4 eps (|x| + |offset / scale|) per element).
+    `ok` is True when every check passes; `mismatches` lists the failures in words, `warnings` what is
+    unusual but not wrong. The obs-of-a-state comparisons (fields, dataset) use `tol`, for RoboMimic at
+    least HOST_STATE_OBS_TOL (`state_obs_tol`: robosuite's stepping observations lag their state by a
+    physics substep); the normaliser round trip its own float32 bound.
+    """
+    from secd_jax import data as data_lib, evaluate, experiment, normalizer
+    from secd_jax.data.episodes import read_robomimic_hdf5
+
+    host = evaluate.host_simulated(env)
+    obs_keys = tuple(obs_keys)
+    ds_keys = tuple(obs_keys if dataset_obs_keys is None else dataset_obs_keys)
+    f = read_robomimic_hdf5(str(demos_path))
+    meta, eps = f["env_args"], f["demos"][:episodes]
+    slices = env.obs_slices()
+    mismatches: list[str] = []
+    warnings: list[str] = []
+    file_keys = list(meta.get("obs_keys", []))
+    group_keys = [list(e["obs"]) for e in eps]
+    if file_keys and file_keys != list(env.obs_keys):
+        mismatches.append(f"file env_args obs_keys {file_keys} != env obs order {list(env.obs_keys)}")
+    for i, g in enumerate(group_keys):
+        absent = sorted(set(env.obs_keys) - set(g))
+        if host and absent:
+            mismatches.append(f"demo {i} records no obs group(s) {absent} that the policy reads")
+        elif not host and set(g) != set(env.obs_keys):
+            mismatches.append(f"demo {i} obs groups {sorted(g)} != env fields {sorted(env.obs_keys)}")
+    for k, n in meta.get("obs_sizes", {}).items():
+        if k in env.obs_sizes and int(n) != env.obs_sizes[k]:
+            mismatches.append(f"file obs_sizes[{k}] = {n} but the env's is {env.obs_sizes[k]}")
+    config_diff = _env_meta(env, meta)
+    if config_diff:
+        mismatches.append(f"demo env config differs from the env's in {config_diff}")
+
+    # recorded obs vs the env's observation of the recorded states (no physics: obs are functions of state)
+    present = [k for k in env.obs_keys if all(k in e["obs"] for e in eps)]
+    rows = np.concatenate([np.asarray(e["states"]) for e in eps])  # every checked frame: one call, one compile
+    setpoint_report = None
+    if host:
+        fields, flat = _host_state_obs(env, demos_path, f["names"][:len(eps)], eps, workers, warnings)
+    else:
+        fields, flat, setpoint_report = _mjx_state_obs(env, eps, rows, present, mismatches, warnings, tol)
+    state_tol = max(tol, HOST_STATE_OBS_TOL) if host else tol  # the bound of every obs-of-a-state comparison
     field_err: dict[str, Any] = {k: None for k in env.obs_keys}
     flat_err: dict[str, Any] = {k: None for k in env.obs_keys}
     for k in present:
@@ -512,9 +614,10 @@ def data_consistency(env, demos_path, obs_keys: Sequence[str], *, dataset_obs_ke
             continue
         field_err[k] = float(np.abs(mine - recd).max())
         flat_err[k] = float(np.abs(flat[:, slices[k]] - recd).max())
-        if field_err[k] > tol:
-            mismatches.append(f"recorded obs/{k} differs from env.obs_dict of the recorded state by {field_err[k]:.3g}")
-        if flat_err[k] > tol:
+        if field_err[k] > state_tol:
+            mismatches.append(f"recorded obs/{k} differs from the env's observation of the recorded state by "
+                              f"{field_err[k]:.3g}")
+        if flat_err[k] > state_tol:
             mismatches.append(f"the env's flat obs at obs_slices()[{k!r}] differs from recorded obs/{k} by "
                               f"{flat_err[k]:.3g} (flat order != obs_sizes order?)")
 
@@ -523,7 +626,8 @@ def data_consistency(env, demos_path, obs_keys: Sequence[str], *, dataset_obs_ke
         store = data_lib.load_dataset(demos_path, obs_keys=ds_keys)
     except ValueError as exc:  # e.g. a field the policy sees is not in the file
         mismatches.append(f"the dataset cannot be built with obs_keys {list(ds_keys)}: {exc}")
-        return _py({"demos": str(demos_path), "episodes_checked": len(eps), "tol": tol, "ok": False,
+        return _py({"demos": str(demos_path), "episodes_checked": len(eps), "tol": tol, "state_obs_tol": state_tol,
+                    "ok": False,
                     "mismatches": mismatches, "warnings": warnings, "orders": {"file_env_args": file_keys,
                     "file_obs_groups": group_keys[0] if group_keys else [], "dataset": None,
                     "policy": list(obs_keys), "env": list(slices)}, "field_max_abs_error": field_err,
@@ -546,7 +650,7 @@ def data_consistency(env, demos_path, obs_keys: Sequence[str], *, dataset_obs_ke
                 mismatches.append(f"dataset episode {j} has {hi - lo} frames, demo {j} {len(env_obs)}")
                 continue
             ds_err = max(ds_err, float(np.abs(state_obs[lo:hi] - env_obs).max()))
-        if ds_err > tol:
+        if ds_err > state_tol:
             col = [f"{k}" for k in ds_keys]
             mismatches.append(f"dataset columns (order {col}) differ from the env observation's policy columns "
                               f"(order {list(obs_keys)}) by {ds_err:.3g}")
@@ -575,7 +679,8 @@ def data_consistency(env, demos_path, obs_keys: Sequence[str], *, dataset_obs_ke
                                  "normalized_min": float(y.min()), "normalized_max": float(y.max())}
 
     return _py({
-        "demos": str(demos_path), "episodes_checked": len(eps), "tol": tol, "ok": not mismatches,
+        "demos": str(demos_path), "episodes_checked": len(eps), "tol": tol, "state_obs_tol": state_tol,
+        "ok": not mismatches,
         "mismatches": mismatches, "warnings": warnings,
         "orders": {"file_env_args": file_keys, "file_obs_groups": group_keys[0] if group_keys else [],
                    "dataset": list(store.obs_keys), "policy": list(obs_keys), "env": list(slices)},
@@ -852,17 +957,22 @@ def learning_curves(run_dirs: Sequence[Any], out_png) -> dict[str, Any]:
 _RENDER_FAILURE: list[str] = []
 
 
-def contact_sheets(env, rollout_result: Mapping[str, Any], out_dir, max_episodes: int = 4) -> dict[str, Any]:
-    """Contact-sheet PNGs of the first `max_episodes` failing episodes of a record_qpos rollout.
+def contact_sheets(env, rollout_result: Mapping[str, Any], out_dir, max_episodes: int = 4,
+                   episode_frames=None) -> dict[str, Any]:
+    """Contact-sheet PNGs of the first `max_episodes` failing episodes of a rollout.
 
+    MJX: the rollout was made with record_qpos=True and its states are rendered here. A host-simulated
+    env (RoboMimic) records no replayable states: `episode_frames(episodes [k]) -> (frames [k] of
+    [T, H, W, 3], success [k])` runs those episodes again with the workers rendering (same episode keys;
+    `rerun_success` says how each re-run ended, since a batch of another size may round differently).
     Rendering needs an OpenGL backend (MUJOCO_GL=egl or osmesa, read when mujoco is first imported);
     without one the error is returned as {"error": ...} with the sheets written before it. After one
     failure no later call in the same process tries to render again (see _RENDER_FAILURE).
     """
     from envs import render
 
-    res = {k: np.asarray(v) for k, v in rollout_result.items()}
-    if "states" not in res:
+    res = {k: np.asarray(v) for k, v in rollout_result.items() if k != "frames"}
+    if "states" not in res and episode_frames is None:
         raise ValueError("contact_sheets needs a rollout made with make_rollout(..., record_qpos=True) (no 'states')")
     failing = np.flatnonzero(~res["success"].astype(bool))[:max_episodes]
     out: dict[str, Any] = {"episodes": failing.tolist(), "sheets": []}
@@ -874,9 +984,16 @@ def contact_sheets(env, rollout_result: Mapping[str, Any], out_dir, max_episodes
         return out
     out_dir = pathlib.Path(out_dir)
     try:
-        for e in failing:
-            T = max(int(res["length"][e]), 1)
-            frames = render.render_states(env.mj_model, res["states"][e][:T], _layout(env), width=320, height=240)
+        if episode_frames is not None:
+            frames_of, rerun_success = episode_frames(failing.tolist())
+            out["rerun_success"] = [bool(x) for x in rerun_success]
+            out["note"] = "failing episodes re-run with the workers rendering (same episode keys)"
+        for j, e in enumerate(failing):
+            if episode_frames is not None:
+                frames = frames_of[j]
+            else:
+                T = max(int(res["length"][e]), 1)
+                frames = render.render_states(env.mj_model, res["states"][e][:T], _layout(env), width=320, height=240)
             path = out_dir / f"episode_{int(e)}_failure.png"
             render.write_png(render.contact_sheet(frames), str(path))
             out["sheets"].append(str(path))
@@ -887,6 +1004,18 @@ def contact_sheets(env, rollout_result: Mapping[str, Any], out_dir, max_episodes
 
 
 # ------------------------------------------------------------------------------------------- main
+EXPERT_PARITY_HOST = ("expert parity compares the scripted expert through the MJX evaluator with the MJX demo "
+                      "generator; the RoboMimic runner executes policy chunks only (its scripted experts run in the "
+                      "demo generator alone), so there is no second harness to compare with")
+
+
+def skipped_sections(report: Mapping[str, Any]) -> dict[str, str]:
+    """{section: why} of the report's sections that did not run ({"skipped": why}) or ran without their
+    env-specific part ({"classified": False, "note": why}: Cup Place's failure phases and placements)."""
+    return {k: v.get("skipped") or v.get("note", "") for k, v in report.items()
+            if isinstance(v, Mapping) and ("skipped" in v or v.get("classified") is False)}
+
+
 def find_demos(explicit: str | None, cfg, run_dir: pathlib.Path) -> tuple[pathlib.Path | None, list[str]]:
     """The demonstrations file for the data diagnostics: --demos, else the config's task.demos, else
     RUN/demos.hdf5 (where `secd train` generates them); (None, paths looked at) when none exists."""
@@ -919,8 +1048,12 @@ def _summary_lines(report: Mapping[str, Any]) -> list[str]:
     lines.append(f"contact sheets: {len(cs['sheets'])} written" + (f"; skipped: {cs['error']}" if "error" in cs else "")
                  + (f" ({cs['note']})" if "note" in cs else ""))
     ep = report["expert_parity"]
-    lines.append(f"expert parity: evaluator {ep['evaluator']['success_rate']:.3f} {_ci(ep['evaluator'])} vs demo generator "
-                 f"{ep['generator']['success_rate']:.3f} {_ci(ep['generator'])}: {'agree' if ep['agree'] else 'DISAGREE'}")
+    if "skipped" in ep:
+        lines.append(f"expert parity: skipped ({ep['skipped']})")
+    else:
+        lines.append(f"expert parity: evaluator {ep['evaluator']['success_rate']:.3f} {_ci(ep['evaluator'])} vs demo "
+                     f"generator {ep['generator']['success_rate']:.3f} {_ci(ep['generator'])}: "
+                     f"{'agree' if ep['agree'] else 'DISAGREE'}")
     data = report["data"]
     if data.get("demos") is None:
         lines.append(f"data diagnostics: {data['note']}")
@@ -1000,15 +1133,27 @@ def main(argv: list[str] | None = None) -> int:
                               "task": cfg.task.name, "policy": prep.policy.name}
 
     experiment.log(f"closed-loop evaluation: {a.episodes} episodes")
+    host = evaluate.host_simulated(env)  # RoboMimic: robosuite in the runner's workers, no MJX state rows
     ecfg = dataclasses.replace(cfg.eval, num_episodes=a.episodes)
-    res = jax.device_get(evaluate.make_rollout(env, prep.planner, ecfg, record_qpos=True)(params, evaluate.episode_keys(ecfg)))
+    keys = evaluate.episode_keys(ecfg)
+    res = jax.device_get(evaluate.make_rollout(env, prep.planner, ecfg, record_qpos=not host)(params, keys))
     report["evaluation"] = _py(experiment.evaluation_summary(prep, res))
     report["failure_phases"] = failure_phases(env, res)
-    report["contact_sheets"] = contact_sheets(env, res, out_dir / "sheets", max_episodes=a.sheets)
+    rerun = None
+    if host:
+        def rerun(episodes):  # the failing episodes again, with the workers rendering (same keys)
+            rcfg = dataclasses.replace(ecfg, num_episodes=len(episodes))
+            r = evaluate.make_rollout(env, prep.planner, rcfg, record_frames=(320, 240, env.video_camera))(
+                params, keys[np.asarray(episodes)])
+            return r["frames"], r["success"]
+    report["contact_sheets"] = contact_sheets(env, res, out_dir / "sheets", max_episodes=a.sheets, episode_frames=rerun)
 
-    experiment.log(f"expert parity: {a.expert_episodes} episodes through the evaluator and the demo generator")
-    report["expert_parity"] = expert_parity(env, num_episodes=a.expert_episodes, n_execute=cfg.eval.n_execute,
-                                            seed=cfg.eval.seed)
+    if host:
+        report["expert_parity"] = {"skipped": EXPERT_PARITY_HOST}
+    else:
+        experiment.log(f"expert parity: {a.expert_episodes} episodes through the evaluator and the demo generator")
+        report["expert_parity"] = expert_parity(env, num_episodes=a.expert_episodes, n_execute=cfg.eval.n_execute,
+                                                seed=cfg.eval.seed)
 
     demos_path, looked = find_demos(a.demos, cfg, run_dir)
     if demos_path is None:
@@ -1023,8 +1168,8 @@ def main(argv: list[str] | None = None) -> int:
                                   "not the run's demonstrations file: its split is not the one trained on"}
         # consistency first: it reports a file that does not fit the env (e.g. a missing field) instead of raising
         report["data_consistency"] = data_consistency(env, demos_path, prep.obs_keys, normalizers=prep.normalizers,
-                                                      episodes=a.replay_episodes)
-        report["replay_demos"] = replay_demos(env, demos_path, episodes=a.replay_episodes)
+                                                      episodes=a.replay_episodes, workers=cfg.eval.workers)
+        report["replay_demos"] = replay_demos(env, demos_path, episodes=a.replay_episodes, workers=cfg.eval.workers)
         report["placement_margin"] = placement_margin(env, demos_path)
         try:
             store = experiment.load_store(cfg, env, demos_path, prep.obs_keys)  # actions as the policy learned them
@@ -1036,6 +1181,7 @@ def main(argv: list[str] | None = None) -> int:
             report["open_loop_error"] = open_loop_error(prep, params, train_store, val_store, num_windows=a.windows,
                                                         key=jax.random.PRNGKey(0), n_execute=cfg.eval.n_execute)
     report["learning_curves"] = learning_curves([run_dir], out_dir / "learning_curves.png")
+    report["skipped"] = skipped_sections(report)
 
     (out_dir / "diagnose.json").write_text(json.dumps(_py(report), indent=1) + "\n")
     for line in _summary_lines(report):

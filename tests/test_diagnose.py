@@ -220,6 +220,38 @@ def test_contact_sheets_report_render_errors_and_skip_successes(tmp_path, monkey
     assert calls == [1] and "not retried" in again["error"]
 
 
+def test_contact_sheets_of_a_rollout_without_states_come_from_its_rerun(tmp_path, monkeypatch):
+    """A host-simulated env (RoboMimic) records no replayable states: its failing episodes are run again
+    with frames, and the re-runs' outcomes are reported beside the sheets."""
+    import types
+
+    monkeypatch.setattr(diagnose, "_RENDER_FAILURE", [])
+    asked = []
+
+    def rerun(episodes):
+        asked.append(episodes)
+        return [np.full((5, 12, 16, 3), 10 * e, np.uint8) for e in episodes], np.array([False, True])
+
+    env = types.SimpleNamespace(name="robomimic/lift")  # no mj_model: nothing to render in this process
+    res = {"success": np.array([True, False, False, False]), "length": np.array([3, 5, 5, 5])}
+    with pytest.raises(ValueError, match="record_qpos=True"):
+        diagnose.contact_sheets(env, res, tmp_path)
+    out = diagnose.contact_sheets(env, res, tmp_path, max_episodes=2, episode_frames=rerun)
+    assert asked == [[1, 2]] and out["episodes"] == [1, 2] and out["rerun_success"] == [False, True]
+    assert [pathlib.Path(p).name for p in out["sheets"]] == ["episode_1_failure.png", "episode_2_failure.png"]
+    import imageio.v2 as imageio
+
+    assert imageio.imread(out["sheets"][1]).max() == 255 and 20 in imageio.imread(out["sheets"][1])
+
+
+def test_skipped_sections_name_their_reason():
+    report = {"evaluation": {"episodes": 2}, "expert_parity": {"skipped": "an MJX harness comparison"},
+              "failure_phases": {"classified": False, "note": "defined for cup_place only"},
+              "placement_margin": {"classified": True}, "task": "robomimic/lift"}
+    assert diagnose.skipped_sections(report) == {"expert_parity": "an MJX harness comparison",
+                                                 "failure_phases": "defined for cup_place only"}
+
+
 def test_contact_sheets_render_with_egl(tmp_path):
     """A real render in a fresh process: MUJOCO_GL must be set before mujoco is first imported."""
     script = (

@@ -518,3 +518,39 @@ def test_robomimic_videos_are_rendered_in_the_workers(lift_checkpoint, tmp_path)
     for k in plain:
         np.testing.assert_array_equal(shot[k], plain[k])
     assert [f.shape for f in shot["frames"]] == [(int(n), 24, 32, 3) for n in plain["length"]]
+
+
+@pytest.mark.slow
+def test_secd_diagnose_on_a_robomimic_checkpoint(lift_checkpoint, tmp_path, capsys):
+    import math
+
+    from secd_jax import diagnose
+
+    cfg, path = lift_checkpoint
+    out = tmp_path / "diag"
+    assert diagnose.main(["--checkpoint", str(path), "--out", str(out), "--episodes", "2", "--replay-episodes", "2",
+                          "--windows", "16", "--sheets", "1"]) == 0
+    report = json.loads((out / "diagnose.json").read_text())
+    finite = lambda x: isinstance(x, (int, float)) and math.isfinite(x)  # noqa: E731
+    ev = report["evaluation"]  # closed loop in the workers, with the observation range monitor
+    assert ev["episodes"] == 2 and finite(ev["success_rate"]) and ev["mean_length"] <= 10
+    assert finite(ev["obs_range"]["worst_max_abs"]) and set(ev["obs_range"]["max_abs"]) >= {"object[0]",
+                                                                                              "robot0_gripper_qpos[1]"}
+    ol = report["open_loop_error"]
+    assert ol["train"]["windows"] == 16 and finite(ol["train"]["executed"]["all"]["rmse"])
+    assert finite(ol["val"]["executed"]["all"]["rmse"])  # held-out windows of the run's own split
+    dc = report["data_consistency"]  # robosuite's obs of each recorded state, in the policy's field order
+    assert dc["ok"], dc["mismatches"]
+    assert dc["orders"]["policy"] == dc["orders"]["dataset"] == list(LIFT_OBS)
+    assert dc["normalizers"]["obs"]["ok"] and dc["normalizers"]["action"]["ok"]
+    assert all(finite(v) and v < dc["state_obs_tol"] for v in dc["field_max_abs_error"].values())
+    rp = report["replay_demos"]  # recorded actions from each demo's first state, in its own model
+    assert rp["episodes"] == 2 and rp["replay_successes"] == rp["recorded_successes"] == 2
+    assert all(p["first_step_over_tol"] is None or p["first_step_over_tol"] >= 20 for p in rp["per_episode"])
+    cs = report["contact_sheets"]  # the failing episode run again with the workers rendering
+    assert len(cs["sheets"]) == 1 and os.path.exists(cs["sheets"][0]) and len(cs["rerun_success"]) == 1
+    assert "MJX" in report["expert_parity"]["skipped"]  # the MJX-only parts say why they did not run
+    assert report["skipped"]["expert_parity"] == report["expert_parity"]["skipped"]
+    assert "cup_place" in report["skipped"]["failure_phases"] and "cup_place" in report["skipped"]["placement_margin"]
+    assert sum(report["failure_phases"]["counts"].values()) == 2
+    assert "expert parity: skipped" in capsys.readouterr().out

@@ -12,9 +12,10 @@ keys. Only successful episodes are kept; the expert's success rate over all atte
 
 `replay(env, model_file, states, actions)` re-executes a demo's actions from its first state in its own
 model and returns the per-step success: the check that the file reproduces its successes.
-`replay_observed` is the same replay with the observations and joint positions it passes through
-(`model_files` reads the models). A demo without a model_file is restored in the model of a fresh
-reset.
+`replay_observed` is the same replay with the observations and joint positions it passes through, and
+`observe_states` the env's observation of every recorded state (no stepping): what `secd diagnose`
+compares with the recorded observations (the runner's workers run both, `model_files` reads the
+models). A demo without a model_file is restored in the model of a fresh reset.
 """
 
 from __future__ import annotations
@@ -105,6 +106,19 @@ def _load_model(env, model_file: str | None) -> None:
     env.reset()
     if model_file:
         env.reset_from_xml_string(model_file)
+
+
+def observe_states(env, model_file: str | None, states: np.ndarray, obs_keys) -> tuple[dict, np.ndarray]:
+    """({key: [T, size]} in RoboMimic's names, flat [T, Do] in `obs_keys` order) of the env's observation
+    at each recorded flat state [T, S] of one demo, in its own model `model_file`."""
+    _load_model(env, model_file)
+    fields, flat = {k: [] for k in obs_keys}, []
+    for row in states:
+        raw = suite.restore_state(env, row)
+        for k, v in suite.dataset_obs(raw, obs_keys).items():
+            fields[k].append(v)
+        flat.append(suite.flat_obs(raw, obs_keys))
+    return {k: np.stack(v) for k, v in fields.items()}, np.stack(flat)
 
 
 def replay_observed(env, model_file: str | None, states: np.ndarray, actions: np.ndarray, obs_keys) -> dict:

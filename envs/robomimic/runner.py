@@ -66,6 +66,8 @@ def _worker_main(conn, env_args_json: str, obs_keys: Sequence[str], n_envs: int,
       ("replay", slot, seed, actions [N, Da])     -> None: reset, then execute every action
       ("expert", slot, seed, horizon, post)       -> one scripted-expert episode (envs.robomimic.experts)
       ("sizes", slot)                             -> {key: size} of the policy's keys (a missing key raises)
+      ("observe", slot, model_file, states [T, S]) -> envs.robomimic.demos.observe_states
+      ("replay_demo", slot, model_file, states, actions) -> envs.robomimic.demos.replay_observed
     A command that raises sends ("error", message) instead of the results ("gl_error" when no GL
     context could be made for a frame) and the worker goes on.
     """
@@ -124,6 +126,12 @@ def _worker_main(conn, env_args_json: str, obs_keys: Sequence[str], n_envs: int,
             return experts.record_episode(e, expert_task, seed=cmd[2], horizon=cmd[3], post_success_steps=cmd[4])
         if kind == "sizes":
             return suite.obs_sizes(suite.reset(e, 0), obs_keys, f"robosuite env {env_args['env_name']!r}")
+        if kind in ("observe", "replay_demo"):
+            from envs.robomimic import demos
+
+            if kind == "observe":
+                return demos.observe_states(e, cmd[2], cmd[3], obs_keys)
+            return demos.replay_observed(e, cmd[2], cmd[3], cmd[4], obs_keys)
         raise ValueError(f"unknown worker command {kind!r}")
 
     try:
@@ -286,6 +294,17 @@ def shared_pool(env, workers: int | None, min_slots: int = 1, n_seeds: int = 1) 
             pool.close()
         pool = _POOLS[key] = Pool(env.env_args, env.obs_keys, n, per)
     return pool
+
+
+def run_commands(env, commands: Sequence[tuple], workers: int | None = None) -> list[Any]:
+    """Independent worker commands (each without its slot: ("observe", model_file, states), ...) spread
+    over the shared pool of `env`, in parallel; their results in order."""
+    pool = shared_pool(env, workers, min_slots=len(commands))
+    per_slot: dict[int, list[tuple]] = {}
+    for i, cmd in enumerate(commands):
+        per_slot.setdefault(i % pool.slots, []).append(cmd)
+    res = pool.round(per_slot)
+    return [res[i % pool.slots][i // pool.slots] for i in range(len(commands))]
 
 
 # --------------------------------------------------------------------------------------- rollout
