@@ -83,3 +83,26 @@ def unoptimized_xla():
         yield
     finally:
         jax.config.update("jax_disable_most_optimizations", before)
+
+
+_GL_PROBE = (
+    "import mujoco; m = mujoco.MjModel.from_xml_string('<mujoco><worldbody><geom size=\"1\"/></worldbody></mujoco>');"
+    "r = mujoco.Renderer(m, 16, 16); r.update_scene(mujoco.MjData(m)); r.render(); r.close()"
+)
+
+
+@pytest.fixture(scope="session")
+def gl_backend():
+    """First MUJOCO_GL backend that can render here (egl, then osmesa), or None: rendering tests skip
+    (or leave their rendering part out) on a machine without a headless GL library."""
+    import os
+    import subprocess
+    import sys
+
+    for backend in ("egl", "osmesa"):
+        env = dict(os.environ, MUJOCO_GL=backend)
+        if backend == "osmesa":
+            env["PYOPENGL_PLATFORM"] = "osmesa"
+        if subprocess.run([sys.executable, "-c", _GL_PROBE], env=env, capture_output=True, timeout=120).returncode == 0:
+            return backend
+    return None

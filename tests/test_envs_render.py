@@ -13,24 +13,6 @@ import pytest
 
 from test_envs_demos import cup_place_demos  # noqa: F401  (shared module fixture: one generated file)
 
-_PROBE = (
-    "import mujoco; m = mujoco.MjModel.from_xml_string('<mujoco><worldbody><geom size=\"1\"/></worldbody></mujoco>');"
-    "r = mujoco.Renderer(m, 16, 16); r.update_scene(mujoco.MjData(m)); r.render(); r.close()"
-)
-
-
-def _gl_backend() -> str | None:
-    """First MUJOCO_GL backend that can render here (egl, then osmesa), or None."""
-    for backend in ("egl", "osmesa"):
-        env = dict(os.environ, MUJOCO_GL=backend)
-        if backend == "osmesa":
-            env["PYOPENGL_PLATFORM"] = "osmesa"
-        r = subprocess.run([sys.executable, "-c", _PROBE], env=env, capture_output=True, timeout=120)
-        if r.returncode == 0:
-            return backend
-    return None
-
-
 def test_make_renderer_names_the_missing_backend_and_does_not_retry(monkeypatch):
     import mujoco
 
@@ -60,8 +42,8 @@ def test_make_renderer_names_the_missing_backend_and_does_not_retry(monkeypatch)
 
 @pytest.mark.mjx
 @pytest.mark.slow
-def test_render_cli_mp4_and_contact_sheet(cup_place_demos, tmp_path):  # noqa: F811
-    backend = _gl_backend()
+def test_render_cli_mp4_and_contact_sheet(cup_place_demos, gl_backend, tmp_path):  # noqa: F811
+    backend = gl_backend
     if backend is None:
         pytest.skip("no headless GL backend: install libegl1 + libgl1-mesa-dri (egl) or libosmesa6 (osmesa)")
     _, eps, _, path = cup_place_demos

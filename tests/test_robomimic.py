@@ -492,13 +492,15 @@ def lift_checkpoint(lift_demos, tmp_path_factory):
 
 
 @pytest.mark.slow
-def test_robomimic_videos_are_rendered_in_the_workers(lift_checkpoint, tmp_path):
+def test_robomimic_videos_are_rendered_in_the_workers(lift_checkpoint, gl_backend, tmp_path):
     import dataclasses
 
     import imageio.v3 as iio
 
     from secd_jax import checkpoint, config, evaluate, experiment, media
 
+    if gl_backend != "egl":  # the workers render through EGL (envs.render.default_gl)
+        pytest.skip("no headless EGL here: install libegl1 + libgl1-mesa-dri")
     cfg, path = lift_checkpoint
     cfg = config.apply_overrides(cfg, ["run.videos=2"])
     prep, params = experiment.trained_policy(cfg, checkpoint.load(path)[0])
@@ -521,15 +523,16 @@ def test_robomimic_videos_are_rendered_in_the_workers(lift_checkpoint, tmp_path)
 
 
 @pytest.mark.slow
-def test_secd_diagnose_on_a_robomimic_checkpoint(lift_checkpoint, tmp_path, capsys):
+def test_secd_diagnose_on_a_robomimic_checkpoint(lift_checkpoint, gl_backend, tmp_path, capsys):
     import math
 
     from secd_jax import diagnose
 
     cfg, path = lift_checkpoint
     out = tmp_path / "diag"
+    sheets = 1 if gl_backend == "egl" else 0  # contact sheets need a GL context in the workers
     assert diagnose.main(["--checkpoint", str(path), "--out", str(out), "--episodes", "2", "--replay-episodes", "2",
-                          "--windows", "16", "--sheets", "1"]) == 0
+                          "--windows", "16", "--sheets", str(sheets)]) == 0
     report = json.loads((out / "diagnose.json").read_text())
     finite = lambda x: isinstance(x, (int, float)) and math.isfinite(x)  # noqa: E731
     ev = report["evaluation"]  # closed loop in the workers, with the observation range monitor
@@ -547,8 +550,9 @@ def test_secd_diagnose_on_a_robomimic_checkpoint(lift_checkpoint, tmp_path, caps
     rp = report["replay_demos"]  # recorded actions from each demo's first state, in its own model
     assert rp["episodes"] == 2 and rp["replay_successes"] == rp["recorded_successes"] == 2
     assert all(p["first_step_over_tol"] is None or p["first_step_over_tol"] >= 20 for p in rp["per_episode"])
-    cs = report["contact_sheets"]  # the failing episode run again with the workers rendering
-    assert len(cs["sheets"]) == 1 and os.path.exists(cs["sheets"][0]) and len(cs["rerun_success"]) == 1
+    cs = report.get("contact_sheets", {})  # the failing episode run again with the workers rendering
+    if sheets:
+        assert len(cs["sheets"]) == 1 and os.path.exists(cs["sheets"][0]) and len(cs["rerun_success"]) == 1
     assert "MJX" in report["expert_parity"]["skipped"]  # the MJX-only parts say why they did not run
     assert report["skipped"]["expert_parity"] == report["expert_parity"]["skipped"]
     assert "cup_place" in report["skipped"]["failure_phases"] and "cup_place" in report["skipped"]["placement_margin"]
