@@ -85,8 +85,10 @@ def main(argv=None):
             p["rounds_s"].append(time.perf_counter() - t0)
         print(f"round {r + 1}/{a.rounds}: " + ", ".join(f"{k} {p['rounds_s'][-1] * 1e3 / spi:.2f} ms/step"
                                                         for k, p in progs.items()), file=sys.stderr, flush=True)
+    from experiments.results import git_commit
+
     out = {"benchmark": "device-mesh overhead of the scanned training iteration (secd_jax.parallel)",
-           "device": str(jax.devices()[0]), "device_kind": getattr(jax.devices()[0], "device_kind", platform),
+           "commit": git_commit(pathlib.Path(__file__).resolve().parents[1]), "device": str(jax.devices()[0]), "device_kind": getattr(jax.devices()[0], "device_kind", platform),
            "devices": n_all, "forced_cpu_devices": a.cpu_devices, "network": list(net.down_dims),
            "dtype": None if cpu else a.dtype, "batch": batch, "num_candidates": 8, "steps_per_iter": spi,
            "rounds": a.rounds, "cases": {}}
