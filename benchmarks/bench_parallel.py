@@ -41,9 +41,9 @@ def main(argv=None):
     import jax
     import numpy as np
 
-    from benchmarks.bench_pipeline import synthetic_store
-    from secd_jax import data as data_lib, normalizer, parallel, train
-    from secd_jax.policies import NetworkConfig, SECDConfig, secd
+    from benchmarks.bench_pipeline import training_setup
+    from secd_jax import parallel, train
+    from secd_jax.policies import NetworkConfig
 
     platform = jax.devices()[0].platform
     cpu = platform == "cpu"
@@ -54,12 +54,7 @@ def main(argv=None):
     batch = a.batch or (32 if cpu else 100)
     spi = a.steps_per_iter or (10 if cpu else 50)
     n_all = jax.device_count()
-    store = synthetic_store(23)
-    pol = secd.make(SECDConfig(variant="D", num_candidates=8, network=net), {"state": (23,)}, 10)
-    ds = data_lib.to_device(store)
-    ds = data_lib.normalize_dataset(ds, normalizer.fit(store.state_obs()), normalizer.fit(store.actions))
-    cfg = train.TrainConfig(steps=10**6, batch_size=batch, steps_per_iter=spi)
-    sampler = lambda d, k: data_lib.sample_batch(d, k, cfg.batch_size)
+    pol, cfg, ds, sampler = training_setup(net, batch=batch, steps_per_iter=spi)
 
     cases = {"no_mesh": None, "mesh_1": parallel.make_mesh(1)}
     if n_all > 1:

@@ -40,13 +40,20 @@ def synthetic_store(obs_dim: int, episodes: int = 200, length: int = 150):
                                  obs_keys=("state",))
 
 
-def bench_train(net: NetworkConfig, seeds: int, steps_per_iter: int, iters: int) -> dict:
+def training_setup(net: NetworkConfig, *, batch: int = 100, steps_per_iter: int, seeds: int = 1):
+    """(policy, TrainConfig, normalised device dataset, sampler) of full-task-shaped SECD-D training on
+    the synthetic store (K = 8 candidates, 23 observation dims, 10 action dims)."""
     store = synthetic_store(23)
-    pol = secd.make(SECDConfig(variant="D", network=net), {"state": (23,)}, 10)
+    pol = secd.make(SECDConfig(variant="D", num_candidates=8, network=net), {"state": (23,)}, 10)
     ds = data_lib.to_device(store)
     ds = data_lib.normalize_dataset(ds, normalizer.fit(store.state_obs()), normalizer.fit(store.actions))
-    cfg = train.TrainConfig(steps=10**6, batch_size=100, steps_per_iter=steps_per_iter, seeds=seeds)
+    cfg = train.TrainConfig(steps=10**6, batch_size=batch, steps_per_iter=steps_per_iter, seeds=seeds)
     sampler = lambda d, k: data_lib.sample_batch(d, k, cfg.batch_size)
+    return pol, cfg, ds, sampler
+
+
+def bench_train(net: NetworkConfig, seeds: int, steps_per_iter: int, iters: int) -> dict:
+    pol, cfg, ds, sampler = training_setup(net, steps_per_iter=steps_per_iter, seeds=seeds)
     state = train.init_states(pol, cfg, jax.random.PRNGKey(0))
     it = train.make_seeded_iteration(pol, cfg, sampler)
     t0 = time.perf_counter()

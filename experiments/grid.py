@@ -39,7 +39,8 @@ resumes an interrupted one from its newest checkpoint (`run.resume=true`), and r
 in this process through `secd_jax.experiment.run` (`--placement sequential`, the default). With
 `--placement shard` each cell trains data-parallel over every device (`train.devices=auto`); with
 `--placement per-device` independent cells run side by side, one worker process per local device that
-sees that device alone (`run_per_device`: a student starts when its teacher has finished). `report` reads only the run directories: markdown
+sees that device alone (`run_per_device`: a student starts when its teacher has finished).
+`report` reads only the run directories: markdown
 and CSV tables (mean +- std across seeds, the pooled Wilson interval, NFE), a PNG of success per method
 and task with intervals, the learning curves, and `experiments/results/<name>.json` in the schema of
 `experiments.results` (whose `cell_from_run` reads each cell).
