@@ -13,7 +13,11 @@ import jax
 import jax.numpy as jnp
 from mujoco import mjx
 
-from envs import gripper
+from envs import gripper, lapack_guard
+
+# MJX's batched Cholesky factorisations deadlock XLA:CPU's thread pool on jaxlib < 0.11.1 (see
+# envs/lapack_guard.py); every MJX env imports this module before it traces a step.
+lapack_guard.install()
 
 
 def substep_ramp(mjx_model: Any, data: Any, prev_ctrl: jax.Array, target_ctrl: jax.Array, n_substeps: int,
