@@ -11,6 +11,12 @@ origin. Every scene holds:
 
 Collisions come only from the explicit `<pair>` list (cup-floor, cup-fingers, cup-palm, cup-cup), which
 keeps the contact count static and small (MJX pads every candidate pair).
+
+MuJoCo Warp (`impl='warp'`) collides cylinders with boxes and honours `surfacevel`, so its scenes can
+be truer (`true_cylinders`): the cup's floor contact is the cylinder itself rather than the thin box
+inscribed in its base, and the conveyor's belt can be a real, collidable box whose `surfacevel` moves
+the cups (`belt_speed`), its top BELT_TOP above the table plane so a cup on the belt touches only the
+belt (the plane contact is 2 mm clear).
 """
 
 from __future__ import annotations
@@ -45,6 +51,8 @@ BASKET_CENTER = (0.15, 0.27)
 BASKET_HALF = 0.09
 BASKET_RIM = 0.06
 COASTER_RADIUS = 0.045
+BELT_TOP = 0.002  # m, top of the collidable surfacevel belt above the table plane (Warp scenes only)
+BELT_HALF_THICKNESS = 0.005
 
 _CONTACT = 'solref="0.01 1" solimp="0.95 0.99 0.001"'
 
@@ -69,15 +77,21 @@ def _cup_bodies(n_cups: int) -> str:
     return "\n".join(out)
 
 
-def _pairs(n_cups: int, floor_condim: int, cup_cup: bool = True) -> str:
+def _pairs(n_cups: int, floor_condim: int, cup_cup: bool = True, true_cylinders: bool = False,
+           belt: bool = False) -> str:
     """The explicit contact pairs; cup_cup=False leaves out the cylinder-cylinder cup pairs (MJX tests
-    every listed pair every substep whether or not the cups are near each other)."""
+    every listed pair every substep whether or not the cups are near each other). true_cylinders: the
+    floor touches the cup cylinder instead of its inscribed base box (Warp only: MJX-JAX's
+    plane-cylinder lifts a yawed upright cup); belt: a cup-belt pair (cylinder-box: Warp only)."""
     out = []
+    floor_geom = "" if true_cylinders else "_base"
     for i in range(n_cups):
         cup = f"cup{i}"
         # condim 1 (frictionless) when the belt friction is emulated by xfrc_applied, else table friction.
         # Default (softer) solref/solimp here: the stiff grasp parameters made a standing cup rock in float32.
-        out.append(f'<pair geom1="floor" geom2="{cup}_base" condim="{floor_condim}" friction="1 1 0.005 0.0001 0.0001"/>')
+        out.append(f'<pair geom1="floor" geom2="{cup}{floor_geom}" condim="{floor_condim}" friction="1 1 0.005 0.0001 0.0001"/>')
+        if belt:
+            out.append(f'<pair geom1="belt" geom2="{cup}" condim="3" friction="1 1 0.005 0.0001 0.0001"/>')
         for g in ("finger_l_pad0", "finger_l_pad1", "finger_r_pad0", "finger_r_pad1"):
             out.append(f'<pair geom1="{g}" geom2="{cup}" condim="3" friction="1.5 1.5 0.005 0.0001 0.0001" {_CONTACT}/>')
         out.append(f'<pair geom1="palm" geom2="{cup}" condim="3" friction="1 1 0.005 0.0001 0.0001" {_CONTACT}/>')
@@ -173,13 +187,23 @@ def _header(name: str) -> str:
 </asset>"""
 
 
-def conveyor_xml(n_cups: int, floor_condim: int = 1, cup_cup_pair: bool = True) -> str:
+def conveyor_xml(n_cups: int, floor_condim: int = 1, cup_cup_pair: bool = True, true_cylinders: bool = False,
+                 belt_surfacevel: float | None = None) -> str:
     """Conveyor Cup scene: belt strip (visual), basket (visual walls), `n_cups` cups, gripper.
 
-    cup_cup_pair=False drops the cup-cup contact pairs (the env's xy penalty force still separates cups)."""
+    cup_cup_pair=False drops the cup-cup contact pairs (the env's xy penalty force still separates cups).
+    true_cylinders: cup floor contact on the cylinder (Warp). belt_surfacevel (m/s, Warp): the belt is a
+    collidable box, top at BELT_TOP, moving the cups through geom surfacevel (belt_speed, 0, 0)."""
     bx, by = BASKET_CENTER
     h, rim = BASKET_HALF, BASKET_RIM
     x0, x1 = BELT_X
+    if belt_surfacevel is None:
+        belt = (f'<geom name="belt" type="box" pos="{(x0 + x1) / 2} 0 -0.0005" size="{(x1 - x0) / 2} {BELT_HALF_WIDTH} 0.001"\n'
+                '        material="belt" contype="0" conaffinity="0"/>')
+    else:
+        belt = (f'<geom name="belt" type="box" pos="{(x0 + x1) / 2} 0 {BELT_TOP - BELT_HALF_THICKNESS}" '
+                f'size="{(x1 - x0) / 2} {BELT_HALF_WIDTH} {BELT_HALF_THICKNESS}" surfacevel="{belt_surfacevel} 0 0"\n'
+                '        material="belt" contype="0" conaffinity="0"/>')
     walls = "\n".join(
         f'<geom name="basket_{n}" type="box" pos="{px} {py} {rim / 2}" size="{sx} {sy} {rim / 2}" '
         'material="basket" contype="0" conaffinity="0"/>'
@@ -196,21 +220,21 @@ def conveyor_xml(n_cups: int, floor_condim: int = 1, cup_cup_pair: bool = True) 
   <camera name="overview" pos="0.15 -1.15 0.95" xyaxes="1 0 0 0 0.62 0.78"/>
   <camera name="top" pos="0.15 0.05 1.5" xyaxes="1 0 0 0 1 0"/>
   <geom name="floor" type="plane" size="3 3 0.1" material="table" contype="0" conaffinity="0"/>
-  <geom name="belt" type="box" pos="{(x0 + x1) / 2} 0 -0.0005" size="{(x1 - x0) / 2} {BELT_HALF_WIDTH} 0.001"
-        material="belt" contype="0" conaffinity="0"/>
+  {belt}
   {walls}
   {_gripper()}
   {_cup_bodies(n_cups)}
 </worldbody>
 <contact>
-{_pairs(n_cups, floor_condim, cup_cup_pair)}
+{_pairs(n_cups, floor_condim, cup_cup_pair, true_cylinders, belt=belt_surfacevel is not None)}
 </contact>
 {_actuators()}
 </mujoco>"""
 
 
-def cup_place_xml() -> str:
-    """Cup Place scene: one cup with ordinary table friction, a visual mocap coaster, gripper."""
+def cup_place_xml(true_cylinders: bool = False) -> str:
+    """Cup Place scene: one cup with ordinary table friction, a visual mocap coaster, gripper.
+    true_cylinders: the floor touches the cup cylinder, not its base box (Warp)."""
     return f"""{_header("cup_place")}
 <worldbody>
   <light pos="0.1 -0.3 1.6" dir="0 0.2 -1" diffuse="0.8 0.8 0.8" castshadow="true"/>
@@ -225,7 +249,7 @@ def cup_place_xml() -> str:
   {_cup_bodies(1)}
 </worldbody>
 <contact>
-{_pairs(1, 3)}
+{_pairs(1, 3, true_cylinders=true_cylinders)}
 </contact>
 {_actuators()}
 </mujoco>"""

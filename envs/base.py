@@ -27,6 +27,8 @@ import jax.numpy as jnp
 import numpy as np
 
 ACTION_SIZE = 10  # dpos(3) in [-1, 1] (x action_scale metres), rot6d(6), gripper closure(1) in [0, 1]
+IMPLS = ("jax", "warp", "auto")  # physics backends (`envs.physics.resolve_impl`)
+WARP_WORLDS = 1024  # worlds the default Warp contact buffer is sized for (`GripperTaskConfig.warp_buffers`)
 
 
 @functools.partial(
@@ -131,6 +133,26 @@ class GripperTaskConfig:
         for name in ("workspace_lo", "workspace_hi", "gripper_home"):
             if len(getattr(self, name)) != 3:
                 raise ValueError(f"{name} must have 3 entries (x, y, z); got {getattr(self, name)!r}")
+
+    def check_backend(self) -> None:
+        """impl in IMPLS; naconmax (contacts of all worlds together) and njmax (constraint rows per world),
+        the Warp buffer sizes, positive when given (None = `warp_buffers`' defaults)."""
+        from secd_jax import _validate as V
+
+        if self.impl not in IMPLS:
+            raise ValueError(f"impl must be one of {', '.join(IMPLS)}; got {self.impl!r}")
+        for name in ("naconmax", "njmax"):
+            if getattr(self, name) is not None:
+                V.check_int(name, getattr(self, name), min_value=1)
+
+    def warp_buffers(self, contacts_per_world: int, rows_per_world: int) -> tuple[int, int]:
+        """(naconmax, njmax) for MuJoCo Warp: the config's values, or by default room for WARP_WORLDS
+        worlds of `contacts_per_world` contacts each and `rows_per_world` constraint rows per world (the
+        env's bounds for its scene). A bigger batch needs a bigger naconmax (`physics.buffers_overflowed`
+        tells when a step dropped contacts)."""
+        naconmax = self.naconmax if self.naconmax is not None else contacts_per_world * WARP_WORLDS
+        njmax = self.njmax if self.njmax is not None else rows_per_world
+        return naconmax, njmax
 
     @property
     def n_substeps(self) -> int:

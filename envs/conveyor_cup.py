@@ -18,6 +18,12 @@ evaluates every listed pair every substep; benchmarks/results/envs_gpu_h100.json
 `belt_emulation=False` builds the plain model (cup floor friction condim 3, no belt force), used to
 compare MJX with C MuJoCo.
 
+Backend (`impl`, see envs/physics.py): under 'warp' the cups touch the floor with their true cylinders
+(not the inscribed base box), and `belt_surfacevel=True` (warp only; with belt_emulation=False) replaces
+the emulation by a real belt: a collidable box, top BELT_TOP (2 mm) above the table plane, whose geom
+`surfacevel` moves the cups at belt_speed through ordinary contact friction (mu 1); cups then start on
+the belt at z = half-height + BELT_TOP. The xy cup-cup penalty force is applied under every backend.
+
 Observation (flat float32, world frame), in this order:
   tcp_pos    [3]       TCP position (m)
   tcp_rot6d  [6]       TCP rotation, first two columns of R (approach axis = third column)
@@ -50,7 +56,6 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx
 
 from envs import assets, gripper, physics
 from envs.base import Env, GripperTaskConfig, State, as_raw_key, nan_guard
@@ -59,6 +64,11 @@ from secd_jax import _validate as V
 BELT_TAU = 0.02  # s, regularisation of the emulated surface friction (cups reach belt speed in ~50 ms)
 BELT_MU = 0.6
 CUP_K, CUP_C = 400.0, 4.0  # cup-cup penalty stiffness (N/m) and damping (N s/m)
+# Warp buffer bounds per cup and for the robot (limits, finger equality): about twice what the expert
+# episodes of tests/test_envs_backends.py reach (two cups: 10 contacts, 49 constraint rows at most).
+WARP_CONTACTS_PER_CUP = 10
+WARP_ROWS_PER_CUP = 40
+WARP_ROWS_ROBOT = 8
 TOUCH_EPS = 0.002  # a cup whose lowest point is below this height touches the floor
 
 
@@ -78,6 +88,10 @@ class ConveyorCupConfig(GripperTaskConfig):
     x_fail: float = 0.85  # m, a cup past this x is lost (end of the reachable workspace)
     belt_emulation: bool = True
     cup_cup_contact: bool = True  # False: no MJX cup-cup contact pair, only the xy penalty force (faster)
+    belt_surfacevel: bool = False  # warp only: a collidable belt moved by geom surfacevel (no emulation)
+    impl: str = "jax"  # physics backend: 'jax' | 'warp' | 'auto' (warp on a GPU, jax on a CPU)
+    naconmax: int | None = None  # warp: contact buffer of all worlds together (None: WARP_WORLDS worlds)
+    njmax: int | None = None  # warp: constraint rows per world (None: the scene's bound)
     workspace_lo: tuple = (-0.55, -0.25, 0.03)  # TCP set-point box (m)
     workspace_hi: tuple = (0.9, 0.45, 0.35)
     gripper_home: tuple = (-0.05, 0.15, 0.2)
@@ -92,8 +106,16 @@ class ConveyorCupConfig(GripperTaskConfig):
         V.check_float("spawn_x", self.spawn_x, low=-0.8, high=0.0)
         V.check_float("spawn_jitter", self.spawn_jitter, low=0.0, high=0.2)
         V.check_float("x_fail", self.x_fail, low=0.2, high=assets.BELT_X[1])
-        if not isinstance(self.cup_cup_contact, bool):
-            raise ValueError(f"cup_cup_contact must be a bool; got {self.cup_cup_contact!r}")
+        for name in ("cup_cup_contact", "belt_emulation", "belt_surfacevel"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be a bool; got {getattr(self, name)!r}")
+        if self.belt_surfacevel and self.belt_emulation:
+            raise ValueError("belt_surfacevel=True needs belt_emulation=False: both would drive the cups "
+                             "(the surfacevel belt's friction and the emulated belt force)")
+        if self.belt_surfacevel and self.impl == "jax":
+            raise ValueError("belt_surfacevel=True needs impl='warp' (or 'auto' on a GPU): MJX's JAX backend "
+                             "ignores geom surfacevel and cannot collide the cylinder cups with the belt box")
+        self.check_backend()
 
 
 def default_config() -> ConveyorCupConfig:
@@ -105,12 +127,21 @@ class ConveyorCup(Env):
 
     def __init__(self, config: ConveyorCupConfig | None = None):
         self.config = cfg = config or default_config()
+        self.impl = physics.resolve_impl(cfg.impl)
+        if cfg.belt_surfacevel and self.impl != "warp":
+            raise ValueError(f"belt_surfacevel=True needs the warp backend; impl={cfg.impl!r} resolved to "
+                             f"{self.impl!r} (MJX's JAX backend ignores geom surfacevel)")
+        warp = self.impl == "warp"
         xml = assets.conveyor_xml(cfg.n_cups, floor_condim=1 if cfg.belt_emulation else 3,
-                                  cup_cup_pair=cfg.cup_cup_contact)
+                                  cup_cup_pair=cfg.cup_cup_contact, true_cylinders=warp,
+                                  belt_surfacevel=cfg.belt_speed if cfg.belt_surfacevel else None)
         self.mj_model = mujoco.MjModel.from_xml_string(xml)
         self.mj_model.opt.timestep = cfg.sim_dt
-        self.mjx_model = mjx.put_model(self.mj_model, impl="jax")
+        self.mjx_model = physics.put_model(self.mj_model, self.impl)
         n = cfg.n_cups
+        self.naconmax, self.njmax = cfg.warp_buffers(WARP_CONTACTS_PER_CUP * n, WARP_ROWS_PER_CUP * n + WARP_ROWS_ROBOT)
+        # height of an active (on-belt) cup's centre at reset: the surfacevel belt is BELT_TOP above the plane
+        self.spawn_z = assets.CUP_HALF_HEIGHT + (assets.BELT_TOP if cfg.belt_surfacevel else 0.0)
         self.cup_body = np.array([mujoco.mj_name2id(self.mj_model, mujoco.mjtObj.mjOBJ_BODY, f"cup{i}") for i in range(n)])
         self.obs_sizes = {"tcp_pos": 3, "tcp_rot6d": 6, "fingers": 2, "cup_pos": 3 * n, "cup_vel": 3 * n, "goal_pos": 2,
                           "tcp_setpoint": 3}
@@ -130,15 +161,19 @@ class ConveyorCup(Env):
         active = (jnp.arange(n) == 0) | is_pair
         park = jnp.stack([-0.9 - 0.15 * jnp.arange(n), jnp.full(n, -0.5)], -1)
         xy = jnp.where(active[:, None], jnp.stack([xs, ys], -1), park)
-        h = assets.CUP_HALF_HEIGHT
-        cups = jax.vmap(lambda p, y: gripper.cup_qpos(jnp.concatenate([p, jnp.array([h])]), y))(xy, yaws)
+        if self.config.belt_surfacevel:  # active cups stand on the raised belt, parked ones on the table
+            h = jnp.where(active, self.spawn_z, assets.CUP_HALF_HEIGHT)[:, None]
+        else:
+            h = jnp.full((n, 1), assets.CUP_HALF_HEIGHT)
+        cups = jax.vmap(lambda p, z, y: gripper.cup_qpos(jnp.concatenate([p, z]), y))(xy, h, yaws)
         home = jnp.array(cfg.gripper_home) + jax.random.uniform(k_home, (3,), minval=-0.03, maxval=0.03)
         qpos = jnp.concatenate([home, jnp.zeros(3), jnp.full(2, assets.FINGER_OPEN), cups.reshape(-1)])
         # Active cups arrive already moving with the belt.
         cup_v = jnp.zeros((n, 6)).at[:, 0].set(jnp.where(active, cfg.belt_speed, 0.0))
         qvel = jnp.concatenate([jnp.zeros(gripper.N_ROBOT_Q), cup_v.reshape(-1)])
         ctrl = gripper.home_ctrl(home)
-        data = mjx.make_data(self.mjx_model).replace(qpos=qpos, qvel=qvel, ctrl=ctrl)
+        data = physics.make_data(self.mj_model, self.mjx_model, self.impl, self.naconmax, self.njmax)
+        data = data.replace(qpos=qpos, qvel=qvel, ctrl=ctrl)
         info = {
             "step": jnp.zeros((), jnp.int32),
             "ctrl": ctrl,

@@ -23,6 +23,9 @@ of the coaster centre in xy, upright (R_zz > 0.95), resting (speed < 5 cm/s, sta
 and released (fingers opened clear of it, or the TCP > 9 cm away).
 
 info: step [] int32; ctrl [7]; setpoint [3]; grip []; success/truncated [] bool; goal [2]; rng [2].
+
+Backend (`impl`, see envs/physics.py): under 'warp' the cup touches the table with its true cylinder
+instead of the thin box inscribed in its base.
 """
 
 from __future__ import annotations
@@ -32,11 +35,13 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import mujoco
-from mujoco import mjx
 
 from envs import assets, gripper, physics
 from envs.base import Env, GripperTaskConfig, State, as_raw_key, nan_guard
 from secd_jax import _validate as V
+
+WARP_CONTACTS = 12  # warp buffer bounds per world, twice what the expert episodes of tests/test_envs_backends.py
+WARP_ROWS = 64  # reach (6 contacts, 29 constraint rows measured at most)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -51,9 +56,13 @@ class CupPlaceConfig(GripperTaskConfig):
     workspace_lo: tuple = (-0.35, -0.3, 0.03)
     workspace_hi: tuple = (0.4, 0.3, 0.35)
     gripper_home: tuple = (0.04, 0.0, 0.2)
+    impl: str = "jax"  # physics backend: 'jax' | 'warp' | 'auto' (warp on a GPU, jax on a CPU)
+    naconmax: int | None = None  # warp: contact buffer of all worlds together (None: WARP_WORLDS worlds)
+    njmax: int | None = None  # warp: constraint rows per world (None: the scene's bound)
 
     def __post_init__(self):
         self.check_gripper_task()
+        self.check_backend()
         V.check_float("success_radius", self.success_radius, low=0.0, low_inclusive=False, high=0.1)
         for name in ("cup_region", "coaster_region"):
             r = getattr(self, name)
@@ -76,9 +85,11 @@ class CupPlace(Env):
 
     def __init__(self, config: CupPlaceConfig | None = None):
         self.config = cfg = config or default_config()
-        self.mj_model = mujoco.MjModel.from_xml_string(assets.cup_place_xml())
+        self.impl = physics.resolve_impl(cfg.impl)
+        self.mj_model = mujoco.MjModel.from_xml_string(assets.cup_place_xml(true_cylinders=self.impl == "warp"))
         self.mj_model.opt.timestep = cfg.sim_dt
-        self.mjx_model = mjx.put_model(self.mj_model, impl="jax")
+        self.mjx_model = physics.put_model(self.mj_model, self.impl)
+        self.naconmax, self.njmax = cfg.warp_buffers(WARP_CONTACTS, WARP_ROWS)
         self.obs_sizes = {"tcp_pos": 3, "tcp_rot6d": 6, "fingers": 2, "cup_pos": 3, "cup_vel": 3, "goal_pos": 2,
                           "tcp_setpoint": 3}
 
@@ -95,7 +106,8 @@ class CupPlace(Env):
         qvel = jnp.zeros(self.mj_model.nv)
         ctrl = gripper.home_ctrl(home)
         mocap = jnp.concatenate([goal, jnp.zeros(1)])[None]
-        data = mjx.make_data(self.mjx_model).replace(qpos=qpos, qvel=qvel, ctrl=ctrl, mocap_pos=mocap)
+        data = physics.make_data(self.mj_model, self.mjx_model, self.impl, self.naconmax, self.njmax)
+        data = data.replace(qpos=qpos, qvel=qvel, ctrl=ctrl, mocap_pos=mocap)
         info = {
             "step": jnp.zeros((), jnp.int32),
             "ctrl": ctrl,
