@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import os
 import pathlib
 
@@ -18,6 +19,26 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 import pytest  # noqa: E402
 
 DATA = pathlib.Path(__file__).resolve().parent / "data"  # vendored test data (golden values and their provenance)
+
+# The physics backends of the MJX envs (envs/physics.py). Warp tests skip when warp-lang (the `warp`
+# extra) is not installed; found without importing it, so collection stays cheap.
+requires_warp = pytest.mark.skipif(importlib.util.find_spec("warp") is None,
+                                   reason="warp-lang not installed: pip install 'secd-jax[warp]'")
+BACKENDS = [pytest.param("jax", id="jax"), pytest.param("warp", id="warp", marks=requires_warp)]
+# The scene each backend is tested on: the defaults under jax; under warp the conveyor's surfacevel belt
+# (true cylinders on a real belt box), the configuration the JAX backend cannot build.
+BACKEND_OVERRIDES = {
+    "jax": {},
+    "warp": {"cup_place": {"impl": "warp"},
+             "conveyor_cup": {"impl": "warp", "belt_emulation": False, "belt_surfacevel": True}},
+}
+
+
+def backend_env(name: str, impl: str):
+    """The shared env `name` on backend `impl` (BACKEND_OVERRIDES), so every test compiles it once."""
+    import envs
+
+    return envs.make(name, **BACKEND_OVERRIDES[impl].get(name, {}))
 
 
 @pytest.fixture

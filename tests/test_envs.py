@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 import envs
+from conftest import BACKENDS, backend_env
 from envs.experts import make_expert
 
 pytestmark = [pytest.mark.mjx, pytest.mark.slow]
@@ -33,10 +34,14 @@ def rollout(env, keys_seed: int, n_steps: int, random_prob: float, noise: float 
     return states, traj
 
 
+@pytest.mark.parametrize("impl", BACKENDS)
 @pytest.mark.parametrize("name", envs.registered())
-def test_api_jit_reset_step_obs_and_determinism(name):
-    env = envs.make(name)
-    assert envs.make(name) is env  # shared instance -> shared compiled functions
+def test_api_jit_reset_step_obs_and_determinism(name, impl):
+    env = backend_env(name, impl)
+    assert backend_env(name, impl) is env  # shared instance -> shared compiled functions
+    assert env.impl == impl and env.mjx_model.impl.value == impl
+    if impl == "jax":
+        assert envs.make(name) is env  # the default backend
     reset, step = envs.jit_reset(env), envs.jit_step(env)
     s0 = reset(jax.random.PRNGKey(3))
     assert s0.obs.shape == (DOCUMENTED_OBS[name],) == (env.observation_size,)
