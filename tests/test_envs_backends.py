@@ -166,9 +166,10 @@ def grasped_state(env, seed: int):
 @pytest.mark.parametrize("name", envs.registered())
 def test_backend_tracks_c_mujoco(name, impl):
     env = backend_env(name, impl)
-    # contact-light: from reset, the hand moves down and about beside the resting (conveyor: riding) cups
+    # contact-light: from reset, the hand moves down and about beside the resting (conveyor: riding) cups,
+    # closing its empty fingers (the check test_envs_physics.py had for the JAX backend, on both)
     s0 = envs.jit_reset(env)(jax.random.PRNGKey(1))
-    light = [act((0.5 * np.sin(0.4 * t), 0.5 * np.cos(0.3 * t), -0.5)) for t in range(N_STEPS)]
+    light = [act((0.5 * np.sin(0.4 * t), 0.5 * np.cos(0.3 * t), -0.5), grip=min(1.0, t / 10)) for t in range(N_STEPS)]
     _, err_light, _ = track_c_mujoco(env, s0, light)
     # contact-heavy: a cup held in the fingers while the hand lifts it clear and swings it (up first, so
     # the held cup does not strike the conveyor's other cup: an impact is chaotic in any two simulators)

@@ -1,4 +1,5 @@
-"""Physics checks: the emulated belt, the surfacevel guard, grasp-and-shake, MJX vs C MuJoCo."""
+"""Physics checks: the emulated belt, the surfacevel guard, grasp-and-shake. MJX against C MuJoCo, on
+both backends, lives in test_envs_backends.py."""
 
 from __future__ import annotations
 
@@ -103,31 +104,3 @@ def test_grasp_lift_and_shake_7s():
     assert max_slip < 0.02, f"cup slipped {max_slip * 100:.2f} cm in the grasp"
     travel = np.ptp(np.asarray(s.data.qpos[:2]))  # the shake actually moved the hand
     assert np.isfinite(travel)
-
-
-def test_mjx_matches_c_mujoco_short_trajectory():
-    """Same model (Cup Place: no belt emulation, no applied forces), same actuator set-point ramps:
-    MJX (float32) and C MuJoCo (float64) stay within a few mm over 15 control steps that move the
-    gripper down next to the cup, while the cup rests on its floor contact."""
-    env = envs.make("cup_place")
-    reset, step = envs.jit_reset(env), envs.jit_step(env)
-    s = reset(jax.random.PRNGKey(1))
-    m = env.mj_model
-    d = mujoco.MjData(m)
-    d.qpos[:] = np.asarray(s.data.qpos)
-    d.qvel[:] = np.asarray(s.data.qvel)
-    d.ctrl[:] = np.asarray(s.data.ctrl)
-    d.mocap_pos[:] = np.asarray(s.data.mocap_pos)
-    n = env.config.n_substeps
-    errs = []
-    for t in range(15):
-        a = act((0.5 * np.sin(0.4 * t), 0.5 * np.cos(0.3 * t), -0.5), grip=min(1.0, t / 10))
-        prev = np.asarray(s.info["ctrl"])
-        s = step(s, a)
-        target = np.asarray(s.info["ctrl"])
-        for i in range(n):
-            d.ctrl[:] = prev + (target - prev) * (i + 1) / n
-            mujoco.mj_step(m, d)
-        errs.append(np.abs(np.asarray(s.data.qpos) - d.qpos).max())
-    assert max(errs) < 2e-3, f"MJX vs C MuJoCo qpos max abs diff {max(errs):.2e}"
-    assert np.linalg.norm(d.qpos[:3] - np.asarray(s.data.qpos[:3])) < 2e-3
