@@ -15,7 +15,7 @@ import dataclasses
 import functools
 
 from envs.base import (ACTION_SIZE, Env, State, batch_reset, jit_reset, jit_step,
-                        rollout_fn)
+                        rollout_fn, select_state)
 
 _REGISTRY = {
     "conveyor_cup": ("envs.conveyor_cup", "ConveyorCup"),

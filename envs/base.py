@@ -59,6 +59,22 @@ class State:
         return dataclasses.replace(self, **kw)
 
 
+
+def select_state(pred: jax.Array, on_true: State, on_false: State) -> State:
+    """`pred ? on_true : on_false` for every leaf of a State (pred a scalar inside vmap, or [B]).
+
+    MJX physics data merges through `mjx.Data.where`: under MuJoCo Warp some of its fields (the contact
+    buffer of all worlds together) are shared by the batch, and a plain tree-wise `where` would give
+    them a batch axis that the next step rejects. For the JAX backend and for non-MJX data it is the
+    tree-wise `where`."""
+    data_t, data_f = on_true.data, on_false.data
+    if hasattr(data_f, "impl") and hasattr(data_f, "where"):  # mjx.Data (not imported here: see module doc)
+        data = data_f.where(pred, data_t)
+    else:
+        data = jax.tree.map(lambda a, b: jnp.where(pred, a, b), data_t, data_f)
+    rest = jax.tree.map(lambda a, b: jnp.where(pred, a, b), on_true.replace(data=None), on_false.replace(data=None))
+    return rest.replace(data=data)
+
 def as_raw_key(key: jax.Array) -> jax.Array:
     """Accept typed (`jax.random.key`) or raw uint32[2] keys; return the raw form stored in State.info."""
     if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):

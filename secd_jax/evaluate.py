@@ -38,6 +38,7 @@ from typing import Any, Callable, Mapping
 import jax
 import jax.numpy as jnp
 
+from envs.base import select_state
 from secd_jax import _validate as V
 from secd_jax import latency, normalizer
 from secd_jax.policies.base import Policy
@@ -197,7 +198,7 @@ def make_rollout(
                     action = to_env_action(state, action)
                 active = ~state.done & (steps < length)
                 nxt = env.step(state, action)
-                state = jax.tree.map(lambda a, b: jnp.where(active, a, b), nxt, state)
+                state = select_state(active, nxt, state)  # Warp's batch-shared buffers stay shared
                 hist = jnp.where(active, jnp.concatenate([hist[1:], nxt.obs[None]], 0), hist)
                 lo = jnp.where(active, jnp.minimum(lo, nxt.obs), lo)
                 hi = jnp.where(active, jnp.maximum(hi, nxt.obs), hi)

@@ -224,3 +224,19 @@ def test_expert_success_under_warp(name):
     success = np.asarray(states.info["success"])
     print(f"{name}/warp: expert success {success.sum()}/{b}")
     assert success.sum() >= b - 1, f"{name}/warp: expert success {success.sum()}/{b}"
+
+
+@pytest.mark.mjx
+@pytest.mark.slow
+@requires_warp
+def test_the_evaluator_runs_a_warp_env():
+    """The closed-loop evaluator merges finished episodes' states with `envs.select_state`: under Warp a
+    tree-wise where gave the batch-shared contact buffer a batch axis and the next step failed."""
+    from secd_jax import evaluate
+
+    env = backend_env("cup_place", "warp")
+    expert = make_expert(env)
+    cfg = evaluate.EvalConfig(num_episodes=2)
+    rollout = evaluate.make_rollout(env, evaluate.expert_planner(lambda state, key: expert(state, key, 1.0)), cfg)
+    res = jax.device_get(rollout(None, evaluate.episode_keys(cfg)))
+    assert res["success"].sum() >= 1, res["success"]
