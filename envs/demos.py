@@ -192,7 +192,7 @@ def main(argv: list[str] | None = None) -> int:
 
     p = argparse.ArgumentParser(prog="secd-demos", description=__doc__.split("\n\n")[0])
     p.add_argument("--task", required=True, choices=envs.registered() + ROBOMIMIC_TASKS,
-                   help="an MJX task, or robomimic/lift|can|square (robosuite, scripted; needs the [robomimic] extra)")
+                   help="an MJX task, or robomimic/lift|can|square|transport (robosuite, scripted; needs the [robomimic] extra)")
     p.add_argument("--episodes", type=int, default=200, help="successful episodes to write")
     p.add_argument("--out", required=True, help="output .hdf5 path")
     p.add_argument("--batch", type=int, default=256, help="parallel environments per rollout")

@@ -8,7 +8,7 @@
     secd eval --checkpoint runs/quickstart/best.npz --eval.num_episodes=1000 --eval.inference_delay=2
     secd eval --checkpoint runs/conveyor/best.npz --task.env.belt_speed=0.35   # env settings that keep the shapes
     secd demos --task conveyor_cup --episodes 200 --out data/conveyor.hdf5
-    secd demos --task robomimic/lift --episodes 200 --out data/lift.hdf5   # robosuite, scripted (lift, can, square)
+    secd demos --task robomimic/lift --episodes 200 --out data/lift.hdf5   # robosuite, scripted (lift, can, square, transport)
     secd train --preset robomimic_lift task.demos=data/lift.hdf5             # or a RoboMimic PH low-dim file
     secd render --demos data/conveyor.hdf5 --episode 0 --out ep0.mp4
     secd diagnose --checkpoint runs/quickstart/best.npz [--episodes 200] [--out DIR] [--demos PATH]

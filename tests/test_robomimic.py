@@ -213,12 +213,10 @@ def test_a_run_may_ask_for_videos_of_a_robomimic_task(tmp_path):
     experiment.check_before_writing(cfg, pathlib.Path(tmp_path / "run"))  # refused before the workers rendered
 
 
-def test_demos_refuse_transport_and_mjx_only_options(tmp_path):
+def test_demos_refuse_mjx_only_options(tmp_path):
     from envs import demos
 
     out = str(tmp_path / "t.hdf5")
-    with pytest.raises(ValueError, match="robomimic/transport has no scripted expert .*two coordinated arms"):
-        demos.main(["--task", "robomimic/transport", "--episodes", "2", "--out", out])
     with pytest.raises(ValueError, match="--noise, --set apply to the MJX tasks only"):
         demos.main(["--task", "robomimic/lift", "--episodes", "2", "--out", out, "--noise", "0", "--set", "a=1"])
     assert not os.path.exists(out)
@@ -407,6 +405,30 @@ def test_scripted_lift_dataset_replays_its_successes(lift_demos):
         obs = rdemos.replay_observed(env, model, demo["states"], demo["actions"], keys)["obs"]
         rec = np.concatenate([demo["obs"][k] for k in keys], 1)
         np.testing.assert_allclose(obs[:20], rec[:20], atol=1e-4)
+
+
+@pytest.mark.slow
+def test_scripted_transport_hands_the_hammer_over_and_replays(tmp_path):
+    """Both arms of TwoArmTransport are scripted: a generated demo succeeds (payload in the target bin,
+    trash in the trash bin), has both arms' 14-dim actions and observations, and replays to the same
+    first success step from its first state."""
+    from envs import demos
+    from envs.robomimic import demos as rdemos
+    from secd_jax.data import episodes
+
+    path = tmp_path / "transport.hdf5"
+    assert demos.main(["--task", "robomimic/transport", "--episodes", "1", "--out", str(path), "--workers", "1",
+                       "--no-progress"]) == 0
+    f = episodes.read_robomimic_hdf5(str(path))
+    demo = f["demos"][0]
+    assert demo["actions"].shape[1] == 14 and demo["rewards"].any()
+    assert {"robot0_eef_pos", "robot1_eef_pos", "robot1_gripper_qpos", "object"} <= set(demo["obs"])
+    env_args = f["metadata"]["env_args"]
+    assert env_args["env_name"] == "TwoArmTransport" and env_args["env_kwargs"]["env_configuration"] == "opposed"
+    env = suite.make_env(suite.parse_env_args(env_args))
+    replayed = rdemos.replay(env, rdemos.model_files(str(path), f["names"])[0], demo["states"], demo["actions"])
+    first = int(np.argmax(demo["rewards"] > 0))
+    assert int(np.argmax(replayed)) == first and replayed[first]
 
 
 @pytest.mark.slow

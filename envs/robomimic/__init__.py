@@ -1,6 +1,6 @@
 """RoboMimic tasks (Lift, Can, Square, Transport) in closed loop over robosuite 1.5.2.
 
-    secd demos --task robomimic/lift --episodes 200 --out data/lift.hdf5      # scripted expert (lift, can, square)
+    secd demos --task robomimic/lift --episodes 200 --out data/lift.hdf5      # scripted expert (lift, can, square, transport)
     secd train --preset robomimic_lift task.demos=data/lift.hdf5
     secd train --preset robomimic_square task.demos=PATH/square/ph/low_dim_v141.hdf5   # a RoboMimic PH file
     secd eval --checkpoint runs/robomimic_lift/best.npz

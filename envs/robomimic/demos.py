@@ -1,7 +1,7 @@
 """Scripted RoboMimic datasets: the waypoint experts (`envs.robomimic.experts`) in the runner's worker
 processes, written by `envs.demos.write_demos` in RoboMimic's layout.
 
-    secd demos --task robomimic/lift --episodes 200 --out data/lift.hdf5 [--seed 0] [--workers N]   # lift, can, square
+    secd demos --task robomimic/lift --episodes 200 --out data/lift.hdf5 [--seed 0] [--workers N]   # lift, can, square, transport
 
 The file is what RoboMimic's low-dim datasets hold: data/demo_i/{obs/<key>, actions, rewards, dones,
 states} plus the demo's `model_file` attribute (its MJCF: robosuite draws object sizes per episode, so
@@ -29,7 +29,7 @@ from envs.robomimic import experts, suite
 
 
 def scripted_env_args(task: str) -> dict:
-    """env_args of a scripted dataset of `task` ('lift', 'can', 'square'): robosuite 1.5's default Panda controller
+    """env_args of a scripted dataset of `task` ('lift', 'can', 'square', 'transport'): robosuite 1.5's default Panda controller
     (BASIC composite, OSC_POSE arm, GRIP gripper) with the world input frame, recorded in full."""
     suite.import_robosuite()
     from robosuite.controllers import load_composite_controller_config
@@ -42,6 +42,8 @@ def scripted_env_args(task: str) -> dict:
                 arm["input_ref_frame"] = "world"
     kwargs = {"robots": list(robots), "control_freq": robomimic.CONTROL_HZ, "controller_configs": ctrl,
               "horizon": horizon, **{k: v for k, v in suite.FORCED_KWARGS.items()}}
+    if len(robots) == 2:
+        kwargs["env_configuration"] = "opposed"  # RoboMimic's Transport: the arms face each other across two tables
     return {"env_name": env_name, "type": 1, "env_kwargs": kwargs}  # type 1: RoboMimic's robosuite env type
 
 
@@ -58,7 +60,7 @@ def generate(task_name: str, episodes: int, *, seed: int = 0, workers: int | Non
 
     task = robomimic.task_key(task_name)
     if task not in experts.SCRIPTED:
-        raise ValueError(f"{task_name} has no scripted expert ({experts.NOT_SCRIPTED.get(task, '')}); scripted: "
+        raise ValueError(f"{task_name} has no scripted expert; scripted: "
                          f"{', '.join(robomimic.PREFIX + t for t in experts.SCRIPTED)}; train it on a RoboMimic "
                          f"dataset (task.demos=PATH.hdf5)")
     if episodes < 1:

@@ -1,8 +1,8 @@
-"""Scripted waypoint experts for RoboMimic Lift, Can and Square over robosuite's OSC_POSE controller,
-and the recording of one expert episode in RoboMimic's dataset layout.
+"""Scripted waypoint experts for RoboMimic Lift, Can, Square and Transport over robosuite's OSC_POSE
+controller, and the recording of one expert episode in RoboMimic's dataset layout.
 
     out = record_episode(env, "lift", seed=3, horizon=400, post_success_steps=10)
-    out: obs {key: [T, size]}, actions [T, 7], rewards [T], dones [T], states [T, S] (MuJoCo's flat state
+    out: obs {key: [T, size]}, actions [T, 7] ([T, 14] for Transport), rewards [T], dones [T], states [T, S] (MuJoCo's flat state
          before each step), model_file (the episode's MJCF, RoboMimic's per-demo attribute), success,
          success_step
 
@@ -23,16 +23,18 @@ a time-out when contact blocks it. Waypoints:
 Each episode draws its own speed, grasp height and hover height (`seed`), so the demonstrations differ
 beyond their start states.
 
-Transport (TwoArmTransport) is not scripted: two coordinated arms, a lid to remove and a hammer to hand
-over; its dataset has to come from RoboMimic (`secd demos` refuses it).
+Transport (TwoArmTransport, two Pandas facing each other across two tables) is `TransportExpert`:
+robot0 lifts the lid off the start bin and sets it on the table, takes the hammer by its handle and holds
+it out over the gap; robot1 meanwhile drops the trash cube from the target bin into the trash bin, then
+takes the hammer from robot0 and puts it in the target bin.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-SCRIPTED = ("lift", "can", "square")
-NOT_SCRIPTED = {"transport": "two coordinated arms, a lid to remove and a hammer to hand over; not scripted"}
+SINGLE_ARM = ("lift", "can", "square")
+SCRIPTED = SINGLE_ARM + ("transport",)
 POS_SCALE = 0.05  # m per unit action (OSC_POSE output_max)
 ROT_SCALE = 0.5   # rad per unit action
 OPEN, CLOSE = -1.0, 1.0
@@ -50,13 +52,12 @@ def _axis_angle(r_err: np.ndarray) -> np.ndarray:
     return axis / (2 * np.sin(angle)) * angle
 
 
-class WaypointExpert:
-    """A phase machine over waypoints; `action(env)` -> [7] OSC delta action for the current step."""
+class ArmScript:
+    """One arm's phase machine over waypoints: per-episode speed, grasp height and hover height, and the
+    OSC delta action toward a waypoint. `robot` indexes `env.robots` (0 for the single-arm tasks)."""
 
-    def __init__(self, env, task: str, rng: np.random.Generator):
-        if task not in SCRIPTED:
-            raise ValueError(f"no scripted expert for RoboMimic task {task!r}; scripted: {', '.join(SCRIPTED)}")
-        self.task, self.rng = task, rng
+    def __init__(self, env, rng: np.random.Generator, robot: int = 0):
+        self.robot, self.rng = robot, rng
         self.speed = rng.uniform(0.5, 0.8)            # max |position action| (x 5 cm per step)
         self.grasp_dz = rng.uniform(-0.005, 0.005)    # grasp height offset
         self.hover = rng.uniform(0.06, 0.10)          # approach height above the object
@@ -65,25 +66,72 @@ class WaypointExpert:
         self.r_goal = self._eef_rot(env)
         self.phase, self.count, self.within = 0, 0, 0
 
-    # -- simulator reads ------------------------------------------------------------------------
-    @staticmethod
-    def _eef_pos(env) -> np.ndarray:
-        return np.array(env.sim.data.site_xpos[env.robots[0].eef_site_id["right"]])
+    # -- simulator reads (of robot `self.robot`) --------------------------------------------------
+    robot = 0
 
-    @staticmethod
-    def _eef_rot(env) -> np.ndarray:
-        return np.array(env.sim.data.site_xmat[env.robots[0].eef_site_id["right"]]).reshape(3, 3)
+    def _eef_pos(self, env) -> np.ndarray:
+        return np.array(env.sim.data.site_xpos[env.robots[self.robot].eef_site_id["right"]])
 
-    def _object_pos(self, env) -> np.ndarray:
-        if self.task == "lift":
-            return np.array(env.sim.data.body_xpos[env.cube_body_id])
-        return np.array(env.sim.data.body_xpos[env.obj_body_id[env.objects[env.object_id].name]])
+    def _eef_rot(self, env) -> np.ndarray:
+        return np.array(env.sim.data.site_xmat[env.robots[self.robot].eef_site_id["right"]]).reshape(3, 3)
 
     def _move(self, env, target: np.ndarray, grip: float) -> tuple[np.ndarray, float]:
         err = target - self._eef_pos(env)
         dpos = np.clip(self.gain * err / POS_SCALE, -self.speed, self.speed)
         drot = np.clip(_axis_angle(self.r_goal @ self._eef_rot(env).T) / ROT_SCALE, -1, 1)
         return np.concatenate([dpos, drot, [grip]]), float(np.linalg.norm(err))
+
+
+    def _follow(self, env, plan) -> np.ndarray:
+        """Step toward plan[phase] = (target [3] or None, grip, tol, hold[, gate]); returns the [7] action.
+
+        gate (default True): the waypoint is not left before it holds; it makes one arm wait for the
+        other (Transport's hand-over)."""
+        target, grip, tol, hold, *rest = plan[min(self.phase, len(plan) - 1)]
+        gate = rest[0] if rest else True
+        if target is None:  # hold still while the fingers move
+            if not hasattr(self, "_held") or self.count == 0:
+                self._held = self._eef_pos(env)
+            a, _ = self._move(env, self._held, grip)
+            self._advance(self.count + 1 >= hold and gate)
+            return a
+        a, err = self._move(env, target, grip)
+        # a waypoint is reached once within `tol` for SETTLE_STEPS steps in a row (passing through it at
+        # speed does not count), or given up on after `hold` (default PHASE_STEPS) steps: blocked by
+        # contact (the fingers on the bin floor or the table)
+        self.within = self.within + 1 if tol is not None and err < tol else 0
+        reached = tol is not None and (self.within >= SETTLE_STEPS or self.count >= (hold or PHASE_STEPS))
+        self._advance(reached and gate and self.phase < len(plan) - 1)
+        return a
+
+    def _turn_fingers(self, env, yaw: float) -> None:
+        """Aim the fingers' closing axis along world yaw `yaw`, the smallest turn about z from the current
+        orientation (the gripper is symmetric under a half turn). The Panda's fingers slide along the
+        eef site's x axis (measured: the finger bodies' offset is +-x of `grip_site`)."""
+        r = self._eef_rot(env)
+        self.r_goal = _rot_z(_wrap(yaw - np.arctan2(r[1, 0], r[0, 0]), np.pi)) @ r
+
+    def _advance(self, done: bool) -> None:
+        if done:
+            self.phase, self.count, self.within = self.phase + 1, 0, 0
+        else:
+            self.count += 1
+
+
+class WaypointExpert(ArmScript):
+    """The single-arm tasks' expert (Lift, Can, Square); `action(env)` -> [7] OSC delta action."""
+
+    def __init__(self, env, task: str, rng: np.random.Generator):
+        if task not in SINGLE_ARM:
+            raise ValueError(f"no single-arm scripted expert for RoboMimic task {task!r}; scripted: "
+                             f"{', '.join(SINGLE_ARM)}")
+        super().__init__(env, rng)
+        self.task = task
+
+    def _object_pos(self, env) -> np.ndarray:
+        if self.task == "lift":
+            return np.array(env.sim.data.body_xpos[env.cube_body_id])
+        return np.array(env.sim.data.body_xpos[env.obj_body_id[env.objects[env.object_id].name]])
 
     # -- Square ---------------------------------------------------------------------------------
     def _nut(self, env):
@@ -130,29 +178,6 @@ class WaypointExpert:
         ]
         return self._follow(env, plan)
 
-    def _follow(self, env, plan) -> np.ndarray:
-        target, grip, tol, hold = plan[min(self.phase, len(plan) - 1)]
-        if target is None:  # hold still while the fingers move
-            if not hasattr(self, "_held") or self.count == 0:
-                self._held = self._eef_pos(env)
-            a, _ = self._move(env, self._held, grip)
-            self._advance(self.count + 1 >= hold)
-            return a
-        a, err = self._move(env, target, grip)
-        # a waypoint is reached once within `tol` for SETTLE_STEPS steps in a row (passing through it at
-        # speed does not count), or given up on after `hold` (default PHASE_STEPS) steps: blocked by
-        # contact (the fingers on the bin floor or the table)
-        self.within = self.within + 1 if tol is not None and err < tol else 0
-        reached = tol is not None and (self.within >= SETTLE_STEPS or self.count >= (hold or PHASE_STEPS))
-        self._advance(reached and self.phase < len(plan) - 1)
-        return a
-
-    def _advance(self, done: bool) -> None:
-        if done:
-            self.phase, self.count, self.within = self.phase + 1, 0, 0
-        else:
-            self.count += 1
-
     def action(self, env) -> np.ndarray:
         if self.task == "square":
             return self._square_action(env)
@@ -179,6 +204,119 @@ class WaypointExpert:
         return self._follow(env, plan)
 
 
+class TransportExpert:
+    """TwoArmTransport (arms opposed across two tables): `action(env)` -> [14], robot0's 7 then robot1's.
+
+    robot0 (start table, y < 0): lid handle -> lift the lid off the start bin -> set it down beside the
+    bin -> the hammer's handle, on robot0's side of its centre -> lift -> present the hammer over the gap
+    between the tables, handle along y -> wait for robot1's grasp -> open -> back off.
+    robot1 (target table, y > 0): the trash cube in the target bin -> lift -> over the trash bin -> lower
+    -> open -> wait above the gap for the hammer -> grasp the handle on its own side of the centre -> wait
+    for robot0 to let go -> carry over the target bin -> lower -> open -> up.
+    The two arms run their own waypoint machines; gates make robot1 wait for the presented hammer and
+    robot0 wait for robot1's closed fingers."""
+
+    HANDOFF = np.array([0.0, 0.0, 1.02])  # the hammer's centre while it changes hands (between the tables)
+    GRIP_OFFSET = 0.06  # each hand holds the handle this far from its centre, robot0 on its side, robot1 on its
+    SAFE_Z = 1.08  # travel height: the bins' walls end at 0.956, the lid's handle sits at 0.975
+
+    def __init__(self, env, rng: np.random.Generator):
+        self.arms = (ArmScript(env, rng, 0), ArmScript(env, rng, 1))
+        self.arms[0].speed = self.arms[1].speed = rng.uniform(0.5, 0.7)
+        self.lid_drop = np.array([-0.2, -0.45, 0.0]) + [rng.uniform(-0.02, 0.02), rng.uniform(-0.02, 0.02), 0]
+        self.init = True
+
+    @staticmethod
+    def _payload(env):
+        """(centre [3], unit handle axis toward the head [3]) of the hammer."""
+        t = env.transport
+        body = env.sim.model.body_name2id(t.payload.root_body)
+        rot = np.array(env.sim.data.body_xmat[body]).reshape(3, 3)
+        head = np.array(env.sim.data.geom_xpos[env.sim.model.geom_name2id("payload_head")])
+        centre = np.array(env.sim.data.body_xpos[body])
+        axis = rot[:, 2] if np.dot(rot[:, 2], head - centre) > 0 else -rot[:, 2]
+        return centre, axis
+
+    def _latch(self, key: str, arm: ArmScript, value: np.ndarray) -> np.ndarray:
+        """`value` as it was on the first step of `arm`'s current phase (targets that move with a held
+        object would otherwise run away with it)."""
+        if arm.count == 0 and arm.within == 0 or key not in self.marks:
+            self.marks[key] = np.array(value)
+        return self.marks[key]
+
+    def action(self, env) -> np.ndarray:
+        a0, a1 = self.arms
+        centre, axis = self._payload(env)
+        if self.init:  # fingers across the lid handle (long along y) and across the trash cube's side
+            self.marks = {"lid": self._site(env, "lid_handle_pos")}
+            a0._turn_fingers(env, 0.0)
+            tq = np.array(env.transport.trash_quat)  # (x, y, z, w)
+            a1._turn_fingers(env, 2 * np.arctan2(tq[2], tq[3]))
+            self.init = False
+        lid = self.marks["lid"]
+        trash = self._site(env, "trash_pos")
+        trash_bin, target_bin = self._site(env, "trash_bin_pos"), self._site(env, "target_bin_pos")
+        # the handle's direction toward robot1 (either end may carry the head): robot0 holds the handle on
+        # its own side of the centre, robot1 on the other, and the hand-over turns it onto +y, a turn of
+        # at most 90 degrees (turning a head that faces robot0 round to robot1 runs the wrist into its limit)
+        axis = axis if axis[1] >= 0 else -axis
+        handle_yaw = float(np.arctan2(axis[1], axis[0]))
+        if a0.phase == 7 and a0.count == 0:  # fingers across the hammer's handle, turned while rising
+            a0._turn_fingers(env, handle_yaw + np.pi / 2)
+        if a0.phase == 11 and a0.count == 0:  # lifting: turn the handle onto +y for the hand-over
+            a0.r_goal = _rot_z(np.pi / 2 - handle_yaw) @ a0._eef_rot(env)
+        if a1.phase == 7 and a1.count == 0:  # fingers across a handle along y
+            a1._turn_fingers(env, 0.0)
+        tail = centre - self.GRIP_OFFSET * axis  # robot0's grip on the handle
+        nose = centre + self.GRIP_OFFSET * axis  # robot1's
+        eef0 = a0._eef_pos(env)
+        safe = self.SAFE_Z
+        flat = np.array([1.0, 1.0, 0.0])
+        # bins and the lid are left and entered vertically: moving down while moving sideways catches
+        # the fingers (or the lid's plate) on the bin walls
+        plan0 = [
+            (lid + [0, 0, a0.hover], OPEN, 0.01, None),                          # 0 above the lid handle
+            (lid + [0, 0, -0.005], OPEN, 0.006, None),                           # 1 down to it
+            (None, CLOSE, None, 8),                                              # 2 close
+            (lid + [0, 0, 0.15], CLOSE, 0.02, None),                             # 3 lift the lid clear
+            (self.lid_drop * flat + [0, 0, lid[2] + 0.15], CLOSE, 0.02, 2 * PHASE_STEPS),  # 4 beside the bin
+            (self.lid_drop * flat + [0, 0, 0.87], CLOSE, 0.015, None),           # 5 down to the table
+            (None, OPEN, None, 10),                                              # 6 let go of the lid
+            (self._latch("up0", a0, eef0) * flat + [0, 0, safe], OPEN, 0.03, None),  # 7 up, turning
+            (tail * flat + [0, 0, safe], OPEN, 0.01, 2 * PHASE_STEPS),           # 8 above the tail
+            (tail + [0, 0, a0.grasp_dz], OPEN, 0.006, 2 * PHASE_STEPS),          # 9 down to it (25 cm)
+            (None, CLOSE, None, 8),                                              # 10 close
+            (self._latch("lift0", a0, eef0) * flat + [0, 0, safe], CLOSE, 0.02, None),  # 11 lift the hammer
+            (self.HANDOFF - [0, self.GRIP_OFFSET, 0] + (eef0 - tail), CLOSE, 0.01, 4 * PHASE_STEPS,
+             a1.phase >= 10),                                                    # 12 present; wait for robot1
+            (None, OPEN, None, 10),                                              # 13 let go
+            (self.HANDOFF + [0, -0.3, 0.12], OPEN, None, None),                   # 14 back off
+        ]
+        plan1 = [
+            (trash * flat + [0, 0, safe], OPEN, 0.01, None),                     # 0 above the trash
+            (trash + [0, 0, a1.grasp_dz], OPEN, 0.006, 2 * PHASE_STEPS),         # 1 down to it (25 cm)
+            (None, CLOSE, None, 8),                                              # 2 close
+            (self._latch("trash", a1, trash) * flat + [0, 0, safe], CLOSE, 0.02, None),  # 3 lift
+            (trash_bin * flat + [0, 0, safe], CLOSE, 0.02, 2 * PHASE_STEPS),     # 4 over the trash bin
+            (trash_bin * flat + [0, 0, 0.95], CLOSE, 0.015, None),               # 5 lower (a cube dropped from
+            (None, OPEN, None, 10),                                              # 6 higher bounced out); drop it
+            (self.HANDOFF + [0, self.GRIP_OFFSET, 0.12], OPEN, 0.02, 8 * PHASE_STEPS,
+             a0.phase == 12 and a0.within >= SETTLE_STEPS),                      # 7 wait above the gap
+            (nose + [0, 0, a1.grasp_dz], OPEN, 0.006, None),                     # 8 down onto the handle
+            (None, CLOSE, None, 8),                                              # 9 close
+            (None, CLOSE, None, 4, a0.phase >= 14),                              # 10 hold until robot0 lets go
+            (target_bin * flat + [0, 0, safe], CLOSE, 0.02, 3 * PHASE_STEPS),    # 11 carry
+            (target_bin * flat + [0, 0, 0.95], CLOSE, 0.015, None),              # 12 lower into the bin
+            (None, OPEN, None, 10),                                              # 13 let go
+            (target_bin * flat + [0, 0, safe + 0.05], OPEN, None, None),         # 14 up
+        ]
+        return np.concatenate([a0._follow(env, plan0), a1._follow(env, plan1)])
+
+    @staticmethod
+    def _site(env, name: str) -> np.ndarray:
+        return np.array(getattr(env.transport, name))
+
+
 def _wrap(angle: float, period: float) -> float:
     """angle folded into [-period / 2, period / 2)."""
     return float((angle + period / 2) % period - period / 2)
@@ -187,6 +325,13 @@ def _wrap(angle: float, period: float) -> float:
 def _rot_z(angle: float) -> np.ndarray:
     c, s = np.cos(angle), np.sin(angle)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def make_expert(env, task: str, rng: np.random.Generator):
+    """The scripted expert of `task`: an object with `action(env)` -> the env's action vector."""
+    if task == "transport":
+        return TransportExpert(env, rng)
+    return WaypointExpert(env, task, rng)
 
 
 def record_episode(env, task: str, *, seed: int, horizon: int, post_success_steps: int = 10,
@@ -202,7 +347,7 @@ def record_episode(env, task: str, *, seed: int, horizon: int, post_success_step
     model_file = env.sim.model.get_xml()
     keys = obs_keys or tuple(sorted(next((a for a, b in suite.OBS_ALIASES.items() if b == k), k)
                                     for k, v in raw.items() if np.ndim(v) == 1 and not k.endswith("proprio-state")))
-    expert = WaypointExpert(env, task, np.random.default_rng([seed, 1]))
+    expert = make_expert(env, task, np.random.default_rng([seed, 1]))
     obs = {k: [] for k in keys}
     actions, rewards, states = [], [], []
     success_step = None
