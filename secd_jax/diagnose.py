@@ -296,15 +296,22 @@ def restore_reset_state(env, template, state_row, setpoint=None):
 def _env_meta(env, meta: Mapping[str, Any]) -> list[str]:
     """Fields of env.config that differ from a demo file's env_args['env_kwargs'] (JSON-normalised); for
     a RoboMimic env, its env_args' env_kwargs (read from its dataset by resolve_task) against the file's,
-    and 'env_name' when the two name different robosuite envs."""
+    and 'env_name' when the two name different robosuite envs.
+
+    An MJX config field the file does not name counts as differing only when the env's value is not the
+    field's default: files written before a field existed (e.g. `impl`, added with the Warp backend) were
+    made with its default."""
     from secd_jax import evaluate
 
+    theirs = json.loads(json.dumps(meta.get("env_kwargs", {})))
     if evaluate.host_simulated(env):
         diff = [] if meta.get("env_name") == env.env_args.get("env_name") else ["env_name"]
         mine = json.loads(json.dumps(env.env_args.get("env_kwargs", {})))
     else:
         diff, mine = [], json.loads(json.dumps(dataclasses.asdict(env.config)))
-    theirs = json.loads(json.dumps(meta.get("env_kwargs", {})))
+        defaults = json.loads(json.dumps({f.name: f.default for f in dataclasses.fields(env.config)
+                                          if f.default is not dataclasses.MISSING}))
+        theirs = {**{k: v for k, v in defaults.items() if k in mine}, **theirs}
     return diff + sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k))
 
 

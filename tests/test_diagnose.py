@@ -543,3 +543,21 @@ def test_main_end_to_end_on_a_hand_made_checkpoint(cup_demos, tmp_path, capsys):
     assert "demo placements:" in printed and "demo multimodality:" in printed
     with pytest.raises(SystemExit, match="seed-index"):
         diagnose.main(["--checkpoint", str(ckpt), "--seed-index", "3"])
+
+
+def test_env_config_fields_a_demo_file_predates_count_only_when_not_default():
+    """A demo file written before a config field existed (`impl`, `naconmax`, ... came with the Warp
+    backend) was made with the field's default: before, diagnose reported every such field as a config
+    mismatch."""
+    import types
+
+    from envs.cup_place import CupPlaceConfig
+
+    cfg = CupPlaceConfig()
+    old_file = {k: v for k, v in json.loads(json.dumps(dataclasses.asdict(cfg))).items()
+                if k not in ("impl", "naconmax", "njmax")}
+    env = types.SimpleNamespace(config=cfg)
+    assert diagnose._env_meta(env, {"env_kwargs": old_file}) == []
+    warp_env = types.SimpleNamespace(config=dataclasses.replace(cfg, impl="warp"))
+    assert diagnose._env_meta(warp_env, {"env_kwargs": old_file}) == ["impl"]
+    assert diagnose._env_meta(env, {"env_kwargs": {**old_file, "episode_length": 7}}) == ["episode_length"]
