@@ -72,6 +72,7 @@ __all__ = [
     "batch_reset",
     "jit_reset",
     "jit_step",
+    "select_state",
     "default_config",
     "make",
     "make_config",

@@ -59,21 +59,22 @@ class State:
         return dataclasses.replace(self, **kw)
 
 
-
 def select_state(pred: jax.Array, on_true: State, on_false: State) -> State:
     """`pred ? on_true : on_false` for every leaf of a State (pred a scalar inside vmap, or [B]).
 
     MJX physics data merges through `mjx.Data.where`: under MuJoCo Warp some of its fields (the contact
     buffer of all worlds together) are shared by the batch, and a plain tree-wise `where` would give
-    them a batch axis that the next step rejects. For the JAX backend and for non-MJX data it is the
-    tree-wise `where`."""
+    them a batch axis that the next step rejects. `Data.where` keeps those shared fields from the data it
+    is called on: here `on_true` (the stepped state), so they are the latest step's. For the JAX backend
+    and for non-MJX data it is the tree-wise `where`."""
     data_t, data_f = on_true.data, on_false.data
-    if hasattr(data_f, "impl") and hasattr(data_f, "where"):  # mjx.Data (not imported here: see module doc)
-        data = data_f.where(pred, data_t)
+    if hasattr(data_t, "impl") and hasattr(data_t, "where"):  # mjx.Data (not imported here: see module doc)
+        data = data_t.where(~pred, data_f)  # Data.where(done, other): other where done, else self
     else:
         data = jax.tree.map(lambda a, b: jnp.where(pred, a, b), data_t, data_f)
     rest = jax.tree.map(lambda a, b: jnp.where(pred, a, b), on_true.replace(data=None), on_false.replace(data=None))
     return rest.replace(data=data)
+
 
 def as_raw_key(key: jax.Array) -> jax.Array:
     """Accept typed (`jax.random.key`) or raw uint32[2] keys; return the raw form stored in State.info."""

@@ -15,8 +15,9 @@ while the cup's lowest point touches the floor; v_surface = (belt_speed, 0) on t
 (the table friction). Cups are kept apart by a penalty force in xy on the centre distance and, by
 default, also by an MJX cylinder-cylinder contact pair; `cup_cup_contact=False` drops the pair (MJX
 evaluates every listed pair every substep; benchmarks/results/envs_gpu_h100.json gives its cost).
-`belt_emulation=False` builds the plain model (cup floor friction condim 3, no belt force), used to
-compare MJX with C MuJoCo.
+`belt_emulation=False` builds the plain model (cup floor friction condim 3, no belt force); under warp
+it is the base of the `surfacevel` belt (tests/test_envs_backends.py compares both backends with C
+MuJoCo).
 
 Backend (`impl`, see envs/physics.py): under 'warp' the cups touch the floor with their true cylinders
 (not the inscribed base box), and `belt_surfacevel=True` (warp only; with belt_emulation=False) replaces

@@ -28,6 +28,7 @@ concurrently on the pool). It changes nothing on GPUs, nor on a jaxlib that has 
 from __future__ import annotations
 
 import math
+import re
 import warnings
 
 # jaxlib's `GetLapackBatchChunkSize`: a batch below this cost (FLOP estimate) runs inline.
@@ -39,11 +40,8 @@ _installed = False
 
 
 def _version(text: str) -> tuple[int, ...]:
-    parts = []
-    for p in text.split(".")[:3]:
-        digits = "".join(ch for ch in p if ch.isdigit())
-        parts.append(int(digits or 0))
-    return tuple(parts)
+    """'0.11.0rc1' -> (0, 11, 0): the leading digits of each of the first three parts."""
+    return tuple(int(re.match(r"\d*", p).group() or 0) for p in text.split(".")[:3])
 
 
 def needed(jaxlib_version: str | None = None) -> bool:
@@ -85,7 +83,9 @@ def _sliced(original, cost_of):
 
     def rule(ctx, *operands, **params):
         batch = ctx.avals_in[0].shape[:-2]
-        if not batch or not all(isinstance(d, int) for d in batch):
+        same = all(a.shape[:len(batch)] == batch and len(a.shape) >= len(batch) + 1
+                   for a in (*ctx.avals_in, *ctx.avals_out))
+        if not batch or not same or not all(isinstance(d, int) for d in batch):
             return original(ctx, *operands, **params)
         count = math.prod(batch)
         step = slice_size(cost_of(ctx.avals_in, params))

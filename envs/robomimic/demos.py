@@ -61,8 +61,7 @@ def generate(task_name: str, episodes: int, *, seed: int = 0, workers: int | Non
     task = robomimic.task_key(task_name)
     if task not in experts.SCRIPTED:
         raise ValueError(f"{task_name} has no scripted expert; scripted: "
-                         f"{', '.join(robomimic.PREFIX + t for t in experts.SCRIPTED)}; train it on a RoboMimic "
-                         f"dataset (task.demos=PATH.hdf5)")
+                         f"{', '.join(robomimic.PREFIX + t for t in experts.SCRIPTED)}")
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1; got {episodes}")
     env_args = scripted_env_args(task)

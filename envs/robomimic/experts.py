@@ -67,8 +67,6 @@ class ArmScript:
         self.phase, self.count, self.within = 0, 0, 0
 
     # -- simulator reads (of robot `self.robot`) --------------------------------------------------
-    robot = 0
-
     def _eef_pos(self, env) -> np.ndarray:
         return np.array(env.sim.data.site_xpos[env.robots[self.robot].eef_site_id["right"]])
 
@@ -145,7 +143,8 @@ class WaypointExpert(ArmScript):
         centre, handle, yaw = self._nut(env)
         eef = self._eef_pos(env)
         peg = np.array(env.sim.data.body_xpos[env.peg1_body_id])
-        if self.phase == 0:  # choose the grasp yaw once: fingers (the eef's y axis) across the handle
+        if self.phase == 0:  # choose the grasp yaw once: the eef's y axis to the nut's yaw + 90 degrees, so
+            # the fingers (they close along the eef's x axis) close along the nut's x axis, on its handle
             r = self._eef_rot(env)
             finger = np.arctan2(r[1, 1], r[0, 1])
             turn = _wrap(yaw + np.pi / 2 - finger, np.pi)  # the gripper is symmetric under a half turn
@@ -240,7 +239,7 @@ class TransportExpert:
     def _latch(self, key: str, arm: ArmScript, value: np.ndarray) -> np.ndarray:
         """`value` as it was on the first step of `arm`'s current phase (targets that move with a held
         object would otherwise run away with it)."""
-        if arm.count == 0 and arm.within == 0 or key not in self.marks:
+        if arm.count == 0 or key not in self.marks:
             self.marks[key] = np.array(value)
         return self.marks[key]
 
