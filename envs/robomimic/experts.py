@@ -210,10 +210,18 @@ class TransportExpert:
     bin -> the hammer's handle, on robot0's side of its centre -> lift -> present the hammer over the gap
     between the tables, handle along y -> wait for robot1's grasp -> open -> back off.
     robot1 (target table, y > 0): the trash cube in the target bin -> lift -> over the trash bin -> lower
-    -> open -> wait above the gap for the hammer -> grasp the handle on its own side of the centre -> wait
-    for robot0 to let go -> carry over the target bin -> lower -> open -> up.
+    -> open -> straight up out of the bin -> wait above the gap for the hammer -> grasp the handle on its
+    own side of the centre -> wait for robot0 to let go -> carry over the target bin -> lower -> open -> up.
     The two arms run their own waypoint machines; gates make robot1 wait for the presented hammer and
-    robot0 wait for robot1's closed fingers."""
+    robot0 wait for robot1's closed fingers.
+
+    The bins stand close to the arms' bases (y = +-0.45, the bases at +-0.81), where the Panda's elbow is
+    nearly folded (joint 4 near its -3.07 limit): there an arm that turns its fingers about z or moves
+    sideways while low winds its forearm and wrist (joints 5 and 6) round, and can run them or its elbow
+    into a limit, where the OSC stalls. So each arm first rises straight to SAFE_Z with its orientation
+    kept and turns its fingers only on the traverse at SAFE_Z (measured on seeds 0..23: robot1 heading for
+    the gap straight out of the trash bin, and robot0 turning while it rose from the lid, stalled that way
+    in 5 of 24 episodes)."""
 
     HANDOFF = np.array([0.0, 0.0, 1.02])  # the hammer's centre while it changes hands (between the tables)
     GRIP_OFFSET = 0.06  # each hand holds the handle this far from its centre, robot0 on its side, robot1 on its
@@ -260,11 +268,11 @@ class TransportExpert:
         # at most 90 degrees (turning a head that faces robot0 round to robot1 runs the wrist into its limit)
         axis = axis if axis[1] >= 0 else -axis
         handle_yaw = float(np.arctan2(axis[1], axis[0]))
-        if a0.phase == 7 and a0.count == 0:  # fingers across the hammer's handle, turned while rising
+        if a0.phase == 8 and a0.count == 0:  # fingers across the hammer's handle, turned at SAFE_Z (not rising)
             a0._turn_fingers(env, handle_yaw + np.pi / 2)
         if a0.phase == 11 and a0.count == 0:  # lifting: turn the handle onto +y for the hand-over
             a0.r_goal = _rot_z(np.pi / 2 - handle_yaw) @ a0._eef_rot(env)
-        if a1.phase == 7 and a1.count == 0:  # fingers across a handle along y
+        if a1.phase == 8 and a1.count == 0:  # fingers across a handle along y, turned at SAFE_Z (not rising)
             a1._turn_fingers(env, 0.0)
         tail = centre - self.GRIP_OFFSET * axis  # robot0's grip on the handle
         nose = centre + self.GRIP_OFFSET * axis  # robot1's
@@ -281,13 +289,13 @@ class TransportExpert:
             (self.lid_drop * flat + [0, 0, lid[2] + 0.15], CLOSE, 0.02, 2 * PHASE_STEPS),  # 4 beside the bin
             (self.lid_drop * flat + [0, 0, 0.87], CLOSE, 0.015, None),           # 5 down to the table
             (None, OPEN, None, 10),                                              # 6 let go of the lid
-            (self._latch("up0", a0, eef0) * flat + [0, 0, safe], OPEN, 0.03, None),  # 7 up, turning
-            (tail * flat + [0, 0, safe], OPEN, 0.01, 2 * PHASE_STEPS),           # 8 above the tail
+            (self._latch("up0", a0, eef0) * flat + [0, 0, safe], OPEN, 0.03, None),  # 7 straight up
+            (tail * flat + [0, 0, safe], OPEN, 0.01, 2 * PHASE_STEPS),           # 8 above the tail, turning
             (tail + [0, 0, a0.grasp_dz], OPEN, 0.006, 2 * PHASE_STEPS),          # 9 down to it (25 cm)
             (None, CLOSE, None, 8),                                              # 10 close
             (self._latch("lift0", a0, eef0) * flat + [0, 0, safe], CLOSE, 0.02, None),  # 11 lift the hammer
             (self.HANDOFF - [0, self.GRIP_OFFSET, 0] + (eef0 - tail), CLOSE, 0.01, 4 * PHASE_STEPS,
-             a1.phase >= 10),                                                    # 12 present; wait for robot1
+             a1.phase >= 11),                                                    # 12 present; wait for robot1
             (None, OPEN, None, 10),                                              # 13 let go
             (self.HANDOFF + [0, -0.3, 0.12], OPEN, None, None),                   # 14 back off
         ]
@@ -299,15 +307,16 @@ class TransportExpert:
             (trash_bin * flat + [0, 0, safe], CLOSE, 0.02, 2 * PHASE_STEPS),     # 4 over the trash bin
             (trash_bin * flat + [0, 0, 0.95], CLOSE, 0.015, None),               # 5 lower (a cube dropped from
             (None, OPEN, None, 10),                                              # 6 higher bounced out); drop it
+            (trash_bin * flat + [0, 0, safe], OPEN, 0.02, None),                 # 7 straight up out of the bin
             (self.HANDOFF + [0, self.GRIP_OFFSET, 0.12], OPEN, 0.02, 8 * PHASE_STEPS,
-             a0.phase == 12 and a0.within >= SETTLE_STEPS),                      # 7 wait above the gap
-            (nose + [0, 0, a1.grasp_dz], OPEN, 0.006, None),                     # 8 down onto the handle
-            (None, CLOSE, None, 8),                                              # 9 close
-            (None, CLOSE, None, 4, a0.phase >= 14),                              # 10 hold until robot0 lets go
-            (target_bin * flat + [0, 0, safe], CLOSE, 0.02, 3 * PHASE_STEPS),    # 11 carry
-            (target_bin * flat + [0, 0, 0.95], CLOSE, 0.015, None),              # 12 lower into the bin
-            (None, OPEN, None, 10),                                              # 13 let go
-            (target_bin * flat + [0, 0, safe + 0.05], OPEN, None, None),         # 14 up
+             a0.phase == 12 and a0.within >= SETTLE_STEPS),                      # 8 wait above the gap, turning
+            (nose + [0, 0, a1.grasp_dz], OPEN, 0.006, None),                     # 9 down onto the handle
+            (None, CLOSE, None, 8),                                              # 10 close
+            (None, CLOSE, None, 4, a0.phase >= 14),                              # 11 hold until robot0 lets go
+            (target_bin * flat + [0, 0, safe], CLOSE, 0.02, 3 * PHASE_STEPS),    # 12 carry
+            (target_bin * flat + [0, 0, 0.95], CLOSE, 0.015, None),              # 13 lower into the bin
+            (None, OPEN, None, 10),                                              # 14 let go
+            (target_bin * flat + [0, 0, safe + 0.05], OPEN, None, None),         # 15 up
         ]
         return np.concatenate([a0._follow(env, plan0), a1._follow(env, plan1)])
 
