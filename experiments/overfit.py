@@ -27,15 +27,13 @@ import numpy as np
 
 
 def _evals(run_dir: pathlib.Path) -> dict[int, float]:
-    """{step: seed-0 closed-loop success} from the run's metrics.jsonl (the last row of a step counts)."""
-    out = {}
+    """{step: seed-0 closed-loop success} from the run's metrics.jsonl (diagnose's reader: the last row of a
+    step counts)."""
+    from secd_jax import diagnose
+
     path = run_dir / "metrics.jsonl"
-    if path.exists():
-        for line in path.read_text().splitlines():
-            row = json.loads(line)
-            if row.get("kind") == "eval":
-                out[int(row["step"])] = float(row["per_seed"][0]["success_rate"])
-    return out
+    rows = diagnose._eval_rows(path) if path.exists() else []
+    return {int(r["step"]): float(r["per_seed"][0]["success_rate"]) for r in rows}
 
 
 def checkpoints(run_dir: pathlib.Path) -> list[pathlib.Path]:
