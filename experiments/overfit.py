@@ -21,7 +21,6 @@ import argparse
 import json
 import pathlib
 import platform
-import subprocess
 
 import numpy as np
 
@@ -41,37 +40,48 @@ def checkpoints(run_dir: pathlib.Path) -> list[pathlib.Path]:
     return sorted(run_dir.glob("ckpt_*.npz"), key=lambda p: int(p.stem.split("_")[1]))
 
 
+def _stores(cfg, prep, run_dir: pathlib.Path, held_out, skip: int):
+    """(training split of the run's demos, held-out store): `held_out` from episode `skip` on, else the
+    run's validation split."""
+    from secd_jax import diagnose, experiment
+    from secd_jax.data import split_store
+
+    demos_path, _ = diagnose.find_demos(None, cfg, run_dir)
+    if demos_path is None:
+        raise ValueError(f"no demonstrations file for {run_dir} (task.demos or RUN/demos.hdf5)")
+    train_store, val_store = split_store(experiment.load_store(cfg, prep.env, demos_path, prep.obs_keys))
+    if held_out is not None:
+        store = experiment.load_store(cfg, prep.env, held_out, prep.obs_keys)
+        if skip >= store.num_episodes:
+            raise ValueError(f"--skip {skip} leaves none of the {store.num_episodes} episodes of {held_out}")
+        return train_store, store.select_episodes(np.arange(skip, store.num_episodes))
+    if val_store is None:
+        raise ValueError(f"{run_dir}'s split holds no validation episode: pass --held-out PATH")
+    return train_store, val_store
+
+
 def run_rows(run_dir, held_out=None, *, skip: int = 0, num_windows: int = 512, seed: int = 0) -> list[dict]:
     """One row per kept checkpoint of `run_dir`: step, closed-loop success, train and held-out RMSE
     (executed indices; overall and per action group) and their ratio."""
     import jax
 
     from secd_jax import checkpoint, config as config_lib, diagnose, experiment
-    from secd_jax.data import split_store
 
     run_dir = pathlib.Path(run_dir)
     paths = checkpoints(run_dir)
     if not paths:
         raise ValueError(f"{run_dir} holds no ckpt_*.npz")
     evals = _evals(run_dir)
-    rows = []
+    rows, stores, task = [], None, None
     for path in paths:
         arrays, meta = checkpoint.load(path)
         cfg = config_lib.from_dict(meta["config"])
         prep, params = experiment.trained_policy(cfg, arrays, where=str(path))
-        demos_path, _ = diagnose.find_demos(None, cfg, run_dir)
-        if demos_path is None:
-            raise ValueError(f"no demonstrations file for {run_dir} (task.demos or RUN/demos.hdf5)")
-        train_store, val_store = split_store(experiment.load_store(cfg, prep.env, demos_path, prep.obs_keys))
-        if held_out is not None:
-            store = experiment.load_store(cfg, prep.env, held_out, prep.obs_keys)
-            if skip >= store.num_episodes:
-                raise ValueError(f"--skip {skip} leaves none of the {store.num_episodes} episodes of {held_out}")
-            held = store.select_episodes(np.arange(skip, store.num_episodes))
-        elif val_store is None:
-            raise ValueError(f"{run_dir}'s split holds no validation episode: pass --held-out PATH")
-        else:
-            held = val_store
+        if stores is None:  # the demos are read once per run: its checkpoints share one task config
+            stores, task = _stores(cfg, prep, run_dir, held_out, skip), cfg.task
+        elif cfg.task != task:
+            raise ValueError(f"{path.name} was trained on another task config than {paths[0].name}")
+        train_store, held = stores
         r = diagnose.open_loop_error(prep, params, train_store, held, num_windows=num_windows,
                                      key=jax.random.PRNGKey(seed))
         ex = lambda split: {g: v["rmse"] for g, v in r[split]["executed"].items()}  # noqa: E731
@@ -82,14 +92,6 @@ def run_rows(run_dir, held_out=None, *, skip: int = 0, num_windows: int = 512, s
                      "train_rmse": ex("train"), "held_out_rmse": ex("val"),
                      "held_over_train": r["val_over_train_rmse"]})
     return rows
-
-
-def _commit() -> str | None:
-    try:
-        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True,
-                              cwd=pathlib.Path(__file__).parent).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return None
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -104,6 +106,8 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit("--skip must be >= 0")
     import jax
 
+    from experiments import results
+
     rows = []
     for run in a.run:
         for row in run_rows(run, a.held_out, skip=a.skip, num_windows=a.windows):
@@ -114,7 +118,7 @@ def main(argv: list[str] | None = None) -> int:
                   f"(x{row['held_over_train']:.2f})", flush=True)
     if a.out:
         out = {"name": pathlib.Path(a.out).stem, "device": f"{jax.devices()[0].device_kind} ({platform.machine()}), "
-               f"jax {jax.__version__}", "commit": _commit(), "held_out": a.held_out, "skip": a.skip, "rows": rows}
+               f"jax {jax.__version__}", "commit": results.git_commit(pathlib.Path(__file__).parent), "held_out": a.held_out, "skip": a.skip, "rows": rows}
         pathlib.Path(a.out).parent.mkdir(parents=True, exist_ok=True)
         pathlib.Path(a.out).write_text(json.dumps(out, indent=1) + "\n")
     return 0

@@ -3,6 +3,7 @@ closed-loop success the run logged."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import jax
@@ -55,6 +56,17 @@ def test_rows_per_checkpoint_with_success_and_held_out_split(tiny_cup_place_demo
     assert all(r["held_out_episodes"] == 1 for r in rows)
     with pytest.raises(ValueError, match="leaves none"):
         overfit.run_rows(run, tiny_cup_place_demos, skip=4)
+
+    # a checkpoint trained on other demos than the run's first: refused, not read with the first's data
+    arrays, meta = checkpoint.load(run / "ckpt_00000100.npz")
+    other = config_lib.from_dict(meta["config"])
+    other = dataclasses.replace(other, task=dataclasses.replace(other.task, num_demos=3))
+    prep = experiment.prepare(other, run)
+    state = train.init_states(prep.policy, other.train, jax.random.PRNGKey(0))
+    checkpoint.save(run, 200, {"state": state, "normalizers": prep.normalizers}, config=config_lib.to_dict(other))
+    with pytest.raises(ValueError, match="another task config"):
+        overfit.run_rows(run, num_windows=16)
+    (run / "ckpt_00000200.npz").unlink()
 
     out = tmp_path / "o.json"
     assert overfit.main(["--run", str(run), "--windows", "32", "--out", str(out)]) == 0
