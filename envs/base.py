@@ -207,9 +207,12 @@ def transition_record(env: Env, state: State, action: jax.Array) -> dict:
 def rollout_fn(env: Env, policy: Callable, n_steps: int) -> Callable:
     """Compiled batched rollout `jit(vmap(scan(policy -> step)))` over `n_steps` control steps.
 
-    policy(state, key, *policy_args) -> action[10], pure. Returns run(states[B], keys[B, 2], *args[B])
-    -> (final states[B], traj) with traj[k] of shape [B, n_steps, ...]:
+    policy(state, key, *policy_args) -> action[10], pure; or -> (executed[10], label[10]): the env steps
+    with `executed` while the trajectory records `label` as the action (DART-style data, envs.demos).
+    Returns run(states[B], keys[B, 2], *args[B]) -> (final states[B], traj) with traj[k] of shape
+    [B, n_steps, ...]:
       obs, action, qpos, qvel, mocap_pos  (before the step),
+      executed                            (only for a policy returning a pair),
       reward, done, success               (after the step).
     Cached on (env, policy, n_steps) so every caller in a process shares one compiled program;
     call it repeatedly on its own output to roll out longer horizons in chunks.
@@ -218,8 +221,11 @@ def rollout_fn(env: Env, policy: Callable, n_steps: int) -> Callable:
     def one(state: State, key: jax.Array, *args):
         def body(s, k):
             a = policy(s, k, *args)
-            rec = transition_record(env, s, a)
-            s2 = env.step(s, a)
+            executed, label = a if isinstance(a, tuple) else (a, a)
+            rec = transition_record(env, s, label)
+            if isinstance(a, tuple):
+                rec["executed"] = executed
+            s2 = env.step(s, executed)
             rec.update(reward=s2.reward, done=s2.done, success=s2.info["success"])
             return s2, rec
 

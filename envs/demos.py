@@ -1,7 +1,7 @@
 """Batched demonstration generation with the scripted experts, written as RoboMimic-layout HDF5 files.
 
     secd-demos --task conveyor_cup --episodes 200 --out data/conveyor.hdf5 [--batch 256] [--seed 0]
-               [--noise 1.0] [--set belt_speed=0.2 --set pair_prob=1.0]
+               [--noise 1.0] [--perturb 0.3] [--set belt_speed=0.2 --set pair_prob=1.0]
 
 Generation runs the compiled `jit(vmap(scan(expert -> step)))` of `envs.rollout_fn` over chunks of
 `chunk` control steps (the progress bar advances per chunk), keeps the successful episodes, trims each
@@ -11,7 +11,8 @@ one after its first success step, and writes them in the RoboMimic layout:
                                    obs_sizes, state_layout, ...), complete (bool, written LAST)
   data/demo_i               attrs: num_samples; datasets:
       obs/<key> [T, size]   one dataset per observation field (see the env module docstring)
-      actions   [T, 10]     the action taken at step t
+      actions   [T, 10]     the action taken at step t (with --perturb: the expert's label at step t)
+      executed_actions [T, 10]  only with --perturb > 0: the perturbed action the env was stepped with
       states    [T, S]      simulator state before step t: concat(qpos, qvel, mocap_pos) (layout in
                             env_args["state_layout"]; RoboMimic stores MuJoCo's flat state here)
       rewards   [T]         reward after step t (1.0 once the task is solved)
@@ -29,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import os
 import time
@@ -79,6 +81,8 @@ def write_demos(path: str, episodes: list[dict], meta: dict) -> None:
                 for k, v in ep["obs"].items():
                     d.create_dataset(f"obs/{k}", data=np.asarray(v, np.float32))
                 d.create_dataset("actions", data=np.asarray(ep["actions"], np.float32))
+                if ep.get("executed_actions") is not None:
+                    d.create_dataset("executed_actions", data=np.asarray(ep["executed_actions"], np.float32))
                 d.create_dataset("states", data=np.asarray(ep["states"], np.float64))
                 d.create_dataset("rewards", data=np.asarray(ep["rewards"], np.float32))
                 d.create_dataset("dones", data=np.asarray(ep["dones"], np.int64))
@@ -112,6 +116,7 @@ def _episodes_from_batch(env, traj: dict, keep_failures: bool = False, post_succ
         yield {
             "obs": env.split_obs(traj["obs"][b, :T]),
             "actions": traj["action"][b, :T],
+            "executed_actions": traj["executed"][b, :T] if "executed" in traj else None,
             "states": states,
             "rewards": traj["reward"][b, :T],
             "dones": dones,
@@ -125,13 +130,50 @@ def _episodes_from_batch(env, traj: dict, keep_failures: bool = False, post_succ
 POST_SUCCESS_STEPS = 10
 
 
+# DART ("DART: Noise Injection for Robust Imitation Learning", Laskey et al., CoRL 2017): the env is
+# stepped with the expert's action plus a perturbation while the file records the expert's own action
+# as the label. The demonstrations then show the expert correcting states its clean rollouts never
+# reach, which are the states a learned policy's own errors lead to. The perturbation is a TCP offset
+# command held for PERTURB_HOLD control steps (0.2 s at 20 Hz), because a chunked policy's error
+# persists over the commands of its chunk; the rotation and gripper commands are not perturbed.
+PERTURB_HOLD = 4
+_PERTURB_STREAM = 0x0DA27  # fold_in tag: the perturbation's keys are independent of the expert's
+
+
+@functools.lru_cache(maxsize=None)
+def perturbed_expert(env):
+    """policy(state, key, noise, random_prob, perturb) -> (executed [10], label [10]) for `envs.rollout_fn`.
+
+    label = the scripted expert's action (`envs.experts.make_expert`); executed = label with
+    perturb * N(0, 1) added to its dpos (units of the action range, clipped to [-1, 1]), the same draw
+    for the PERTURB_HOLD steps of a block (keyed on the episode's info["rng"] and info["step"] //
+    PERTURB_HOLD, so it needs no carried state). perturb = 0 executes the label itself.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    from envs.experts import make_expert
+
+    expert = make_expert(env)
+
+    def policy(state, key, noise, random_prob, perturb):
+        label = expert(state, key, noise, random_prob)
+        k = jax.random.fold_in(jax.random.fold_in(state.info["rng"], _PERTURB_STREAM), state.info["step"] // PERTURB_HOLD)
+        dpos = jnp.clip(label[:3] + perturb * jax.random.normal(k, (3,)), -1.0, 1.0)
+        return jnp.concatenate([dpos, label[3:]]).astype(label.dtype), label
+
+    return policy
+
+
 def generate(env, episodes: int, *, batch: int = 256, seed: int = 0, noise: float = 1.0, chunk: int = 40,
              max_batches: int | None = None, progress: bool = True,
-             post_success_steps: int = POST_SUCCESS_STEPS) -> tuple[list[dict], dict]:
+             post_success_steps: int = POST_SUCCESS_STEPS, perturb: float = 0.0) -> tuple[list[dict], dict]:
     """Roll out the expert in batches until `episodes` successful episodes are collected.
 
     post_success_steps: control steps kept after the first success (the expert's release and retreat),
     so that the demonstrations show what follows a placement, not only the step that completes it.
+    perturb: DART perturbation scale (`perturbed_expert`; 0 = none). With perturb > 0 each episode's
+    `actions` are the expert's labels and `executed_actions` what the env was stepped with.
 
     Returns (episodes, stats) with stats = attempts, successes, success_rate, seconds.
     """
@@ -147,10 +189,12 @@ def generate(env, episodes: int, *, batch: int = 256, seed: int = 0, noise: floa
     V.check_int("chunk", chunk, min_value=1)
     V.check_float("noise", noise, low=0.0, high=10.0)
     V.check_int("post_success_steps", post_success_steps, min_value=0)
+    V.check_float("perturb", perturb, low=0.0, high=2.0)
     horizon = env.config.episode_length
     n_chunks = -(-horizon // chunk)
     max_batches = max_batches or 4 * (-(-episodes // batch)) + 2
-    run = envs.rollout_fn(env, make_expert(env), chunk)
+    policy = perturbed_expert(env) if perturb > 0 else make_expert(env)
+    run = envs.rollout_fn(env, policy, chunk)
     root = jax.random.PRNGKey(seed)
     out: list[dict] = []
     attempts = succ_total = 0
@@ -160,6 +204,8 @@ def generate(env, episodes: int, *, batch: int = 256, seed: int = 0, noise: floa
         kb = jax.random.fold_in(root, bi)
         states = envs.batch_reset(env, jax.random.split(jax.random.fold_in(kb, 0), batch))
         args = (jnp.full(batch, noise, jnp.float32), jnp.zeros(batch, jnp.float32))
+        if perturb > 0:
+            args += (jnp.full(batch, perturb, jnp.float32),)
         parts = []
         for ci in range(n_chunks):
             keys = jax.random.split(jax.random.fold_in(kb, ci + 1), batch)
@@ -201,6 +247,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--chunk", type=int, default=40, help="control steps per compiled rollout call")
     p.add_argument("--post-success", type=int, default=POST_SUCCESS_STEPS, metavar="STEPS",
                    help=f"control steps kept after each episode's first success (default {POST_SUCCESS_STEPS})")
+    p.add_argument("--perturb", type=float, default=0.0,
+                   help="DART perturbation of the executed TCP commands (units of the action range, held "
+                        f"{PERTURB_HOLD} steps); the file records the expert's labels (default 0 = none)")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="env config override")
     p.add_argument("--workers", type=int, default=None, help="robomimic tasks: worker processes (default: every core)")
     p.add_argument("--no-progress", action="store_true")
@@ -214,8 +263,9 @@ def main(argv: list[str] | None = None) -> int:
         return _robomimic_main(a, p)
     env = envs.make(a.task, **_parse_overrides(a.set))
     eps, stats = generate(env, a.episodes, batch=a.batch, seed=a.seed, noise=a.noise, chunk=a.chunk,
-                          progress=not a.no_progress, post_success_steps=a.post_success)
-    meta = dict(env_args(env), generator={"seed": a.seed, "noise": a.noise, "post_success_steps": a.post_success, **stats})
+                          progress=not a.no_progress, post_success_steps=a.post_success, perturb=a.perturb)
+    meta = dict(env_args(env), generator={"seed": a.seed, "noise": a.noise, "post_success_steps": a.post_success,
+                                          "perturb": a.perturb, **stats})
     write_demos(a.out, eps, meta)
     print(json.dumps({"out": a.out, "episodes": len(eps), **stats}))
     return 0 if len(eps) == a.episodes else 1
@@ -226,8 +276,8 @@ ROBOMIMIC_TASKS = ("robomimic/lift", "robomimic/can", "robomimic/square", "robom
 
 def _robomimic_main(a, parser) -> int:
     """`secd demos --task robomimic/...`: scripted robosuite episodes (envs.robomimic.demos). The MJX
-    generator's --batch, --chunk, --noise and --set do not apply and are refused."""
-    mjx_only = [f"--{n.replace('_', '-')}" for n in ("batch", "chunk", "noise", "set")
+    generator's --batch, --chunk, --noise, --perturb and --set do not apply and are refused."""
+    mjx_only = [f"--{n.replace('_', '-')}" for n in ("batch", "chunk", "noise", "set", "perturb")
                 if getattr(a, n) != parser.get_default(n)]
     if mjx_only:
         raise ValueError(f"{', '.join(mjx_only)} apply to the MJX tasks only, not {a.task}")

@@ -45,6 +45,11 @@ class TaskConfig:
     no demonstration shows what follows a placement and a policy that sets the cup down a step early or
     late parks there, holding it (measured in the README's Task results).
 
+    demo_perturb: DART perturbation of the generated demonstrations (`secd demos --perturb`,
+    `envs.demos.perturbed_expert`): the env is stepped with the expert's TCP command plus perturb * N(0, 1)
+    (units of the action range, held 4 control steps) while the file records the expert's own command,
+    so the data shows it correcting the off-course states a learned policy's errors lead to. 0 = none.
+
     action_repr: what the policy's position commands mean. 'delta' = the env's own action (set-point
     increments, dpos in [-1, 1]); 'setpoint' = the absolute TCP set-point each command asks for, in
     metres (`envs.gripper.setpoint_actions`; the evaluator turns each executed one back into the env's
@@ -64,6 +69,7 @@ class TaskConfig:
     action_min_range: float = 0.05
     action_repr: str = "setpoint"
     demo_post_success: int = POST_SUCCESS_STEPS
+    demo_perturb: float = 0.0
 
     def __post_init__(self):
         if isinstance(self.env, Mapping):
@@ -74,6 +80,7 @@ class TaskConfig:
         V.check_float("task.obs_min_range", self.obs_min_range, low=0.0)
         V.check_float("task.action_min_range", self.action_min_range, low=0.0)
         V.check_int("task.demo_post_success", self.demo_post_success, min_value=0)
+        V.check_float("task.demo_perturb", self.demo_perturb, low=0.0, high=2.0)
         if self.action_repr not in ACTION_REPRS:
             raise ValueError(f"task.action_repr must be one of {', '.join(ACTION_REPRS)}; got {self.action_repr!r}")
         if self.obs_keys is not None:

@@ -50,6 +50,8 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from secd_jax.data.episodes import DEMO_EXTRAS, EXECUTED_ACTIONS, stepped_actions
+
 # robosuite steps with lite physics: the observation a step returns reads the kinematics from before its
 # last physics substep, while observing a restored state forwards it first. So a RoboMimic file's
 # recorded obs and robosuite's obs of the recorded state differ by one substep (2 ms) of motion (a few
@@ -64,6 +66,10 @@ RESET_TOL = 1e-6  # a float32 state written as float64: 0.065 comes back as 0.06
 ACTION_GROUPS = {"dpos": (0, 3), "rot6d": (3, 9), "gripper": (9, 10)}
 PHASES = ("success", "never_grasped", "tipped", "timed_out_near_goal", "held_at_timeout", "released_off_coaster",
           "dropped")
+# The demo datasets a replay reads: a DART file (`secd demos --perturb`) stepped its simulator with its
+# executed_actions, not with its labels.
+_EXTRAS_STEPPED = DEMO_EXTRAS + (EXECUTED_ACTIONS,)
+_OPTIONAL_STEPPED = ("states", EXECUTED_ACTIONS)
 
 
 def _py(x: Any) -> Any:
@@ -342,7 +348,7 @@ def replay_demos(env, demos_path, *, episodes: int = 8, tol: float = 1e-3, worke
     from secd_jax.data.episodes import read_robomimic_hdf5
 
     host = evaluate.host_simulated(env)
-    f = read_robomimic_hdf5(str(demos_path))
+    f = read_robomimic_hdf5(str(demos_path), extras=_EXTRAS_STEPPED, optional=_OPTIONAL_STEPPED)
     eps = f["demos"][:episodes]
     if not eps:
         raise ValueError(f"{demos_path} holds no demos")
@@ -416,7 +422,7 @@ def _replay_mjx(env, f, eps, common, lengths):
     rows = np.stack([e["states"][0] for e in eps])
     actions = np.zeros((len(eps), t_max, env.action_size), np.float32)
     for i, e in enumerate(eps):
-        actions[i, :lengths[i]] = e["actions"]
+        actions[i, :lengths[i]] = stepped_actions(e)
     reset_err = [reset_convention_error(env, r) for r in rows]
     from_file = SETPOINT_KEY in common
     setpoints = np.stack([e["obs"][SETPOINT_KEY][0] for e in eps]) if from_file else rows[:, :3]
@@ -457,7 +463,7 @@ def _replay_host(env, demos_path, names, eps, workers):
     from envs.robomimic import demos as rdemos, runner
 
     models = rdemos.model_files(demos_path, names)
-    got = runner.run_commands(env, [("replay_demo", m, e["states"], e["actions"]) for m, e in zip(models, eps)],
+    got = runner.run_commands(env, [("replay_demo", m, e["states"], stepped_actions(e)) for m, e in zip(models, eps)],
                               workers)
     # a flat robosuite state row is (time, qpos, qvel)
     rec_qpos = [np.asarray(e["states"])[:, 1:1 + g["qpos"].shape[1]] for e, g in zip(eps, got)]
@@ -476,7 +482,8 @@ def _replay_host(env, demos_path, names, eps, workers):
 # -------------------------------------------------------------------------------- data consistency
 def _setpoint_checks(env, eps: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     """Recorded TCP set-points vs the reset convention (row 0 = TCP position) and the controller's update
-    sp[t+1] = clip(sp[t] + action_scale * clip(dpos[t], -1, 1), workspace) (envs.gripper.action_to_ctrl)."""
+    sp[t+1] = clip(sp[t] + action_scale * clip(dpos[t], -1, 1), workspace) (envs.gripper.action_to_ctrl),
+    with dpos from the actions the env was stepped with (`stepped_actions`: a DART file's executed ones)."""
     cfg = env.config
     first = max(float(np.abs(np.asarray(e["obs"][SETPOINT_KEY][0], np.float64) - np.asarray(e["states"][0][:3])).max())
                 for e in eps)
@@ -485,7 +492,7 @@ def _setpoint_checks(env, eps: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
         err = 0.0
         for e in eps:
             sp = np.asarray(e["obs"][SETPOINT_KEY], np.float32)
-            dpos = np.clip(np.nan_to_num(np.asarray(e["actions"], np.float32)[:, :3], nan=0.0, posinf=0.0, neginf=0.0),
+            dpos = np.clip(np.nan_to_num(np.asarray(stepped_actions(e), np.float32)[:, :3], nan=0.0, posinf=0.0, neginf=0.0),
                            -1.0, 1.0)
             nxt = np.clip(sp[:-1] + np.float32(cfg.action_scale) * dpos[:-1], np.float32(cfg.workspace_lo),
                           np.float32(cfg.workspace_hi))
@@ -580,7 +587,7 @@ def data_consistency(env, demos_path, obs_keys: Sequence[str], *, dataset_obs_ke
     host = evaluate.host_simulated(env)
     obs_keys = tuple(obs_keys)
     ds_keys = tuple(obs_keys if dataset_obs_keys is None else dataset_obs_keys)
-    f = read_robomimic_hdf5(str(demos_path))
+    f = read_robomimic_hdf5(str(demos_path), extras=_EXTRAS_STEPPED, optional=_OPTIONAL_STEPPED)
     meta, eps = f["env_args"], f["demos"][:episodes]
     slices = env.obs_slices()
     mismatches: list[str] = []

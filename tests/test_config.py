@@ -26,6 +26,23 @@ def test_bad_action_repr_is_named():
         config.apply_overrides(config.preset("quickstart"), ["task.action_repr=absolute"])
 
 
+@pytest.mark.parametrize("value", ["-0.1", "3.0"])
+def test_bad_demo_perturb_is_named(value):
+    with pytest.raises(ValueError, match="task.demo_perturb"):
+        config.apply_overrides(config.preset("quickstart"), [f"task.demo_perturb={value}"])
+
+
+def test_demo_perturb_defaults_off_and_saved_configs_without_it_load():
+    """A run saved before the field existed generated unperturbed demos: 0, today's default."""
+    cfg = config.preset("cup_place")
+    assert cfg.task.demo_perturb == 0.0
+    d = config.to_dict(cfg)
+    del d["task"]["demo_perturb"]
+    assert config.from_dict(d).task.demo_perturb == 0.0
+    on = config.apply_overrides(cfg, ["task.demo_perturb=0.05"])
+    assert config.from_dict(config.to_dict(on)).task.demo_perturb == 0.05
+
+
 def test_another_task_drops_the_base_configs_env_settings():
     """The default (quickstart) narrows Cup Place's start regions; `task.name=conveyor_cup` on top of it
     used to keep them and fail with "unknown config field(s) ['coaster_region', 'cup_region'] for

@@ -8,8 +8,8 @@ import h5py
 import numpy as np
 import pytest
 
-from secd_jax.data.episodes import (DatasetConfig, EpisodeStore, IncompleteDemoFileError, from_robomimic_hdf5,
-                                    from_zarr, load_dataset, read_robomimic_hdf5)
+from secd_jax.data.episodes import (EXECUTED_ACTIONS, DatasetConfig, EpisodeStore, IncompleteDemoFileError,
+                                    from_robomimic_hdf5, from_zarr, load_dataset, read_robomimic_hdf5, stepped_actions)
 from secd_jax.data.split import split_store
 
 KEYS = {"object": 5, "robot0_eef_pos": 3, "robot0_gripper_qpos": 2}
@@ -166,6 +166,29 @@ def test_read_robomimic_hdf5_demo_by_demo(tmp_path):
     with pytest.raises(IncompleteDemoFileError, match=r"demo_2 has no 'rewards' dataset"):
         read_robomimic_hdf5(path)
     assert from_robomimic_hdf5(path, ["object"]).num_episodes == 3  # training needs no rewards
+
+
+def test_stepped_actions_are_the_executed_ones_of_a_perturbed_file(tmp_path):
+    """A DART file's executed_actions are read as an optional extra (checked for length like any other)
+    and are what its simulator was stepped with; training's reader keeps the labels."""
+    path = tmp_path / "d.hdf5"
+    content = write_robomimic(path, [4, 3])
+    executed = np.full((4, 4), 0.5)
+    with h5py.File(path, "r+") as h:
+        h.create_dataset(f"data/demo_0/{EXECUTED_ACTIONS}", data=executed)
+    extras = ("states", "rewards", "dones", EXECUTED_ACTIONS)
+    f = read_robomimic_hdf5(path, extras=extras, optional=("states", EXECUTED_ACTIONS))
+    d0, d1 = f["demos"]
+    np.testing.assert_array_equal(stepped_actions(d0), executed)
+    np.testing.assert_array_equal(d0["actions"], content[0][1])  # the label
+    assert d1[EXECUTED_ACTIONS] is None
+    np.testing.assert_array_equal(stepped_actions(d1), content[1][1])
+    np.testing.assert_array_equal(from_robomimic_hdf5(path, ["object"]).actions[:4], content[0][1])
+    with h5py.File(path, "r+") as h:
+        del h[f"data/demo_0/{EXECUTED_ACTIONS}"]
+        h.create_dataset(f"data/demo_0/{EXECUTED_ACTIONS}", data=executed[:2])
+    with pytest.raises(IncompleteDemoFileError, match=EXECUTED_ACTIONS):
+        read_robomimic_hdf5(path, extras=extras, optional=("states", EXECUTED_ACTIONS))
 
 
 @pytest.mark.parametrize(

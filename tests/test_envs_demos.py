@@ -136,3 +136,83 @@ def test_demos_cli_keeps_the_same_post_success_steps_as_a_run(monkeypatch, tmp_p
     assert TaskConfig().demo_post_success == demos.POST_SUCCESS_STEPS == 10
     assert seen["post_success_steps"] == expected
     assert seen["meta"]["generator"]["post_success_steps"] == expected
+
+
+@pytest.fixture(scope="module")
+def perturbed_demos(tmp_path_factory):
+    env = envs.make("cup_place")
+    eps, stats = demos.generate(env, 2, batch=32, seed=7, chunk=40, max_batches=2, progress=False, perturb=0.07)
+    path = tmp_path_factory.mktemp("dart") / "cup_place_dart.hdf5"
+    demos.write_demos(path, eps, demos.env_args(env))
+    return env, eps, stats, path
+
+
+def test_perturbed_demos_record_the_expert_label_and_what_was_executed(perturbed_demos):
+    """DART data: the env steps with label + a perturbation of the TCP command only, held PERTURB_HOLD
+    steps; the file keeps both, and an unperturbed file has no executed_actions."""
+    env, eps, stats, path = perturbed_demos
+    assert len(eps) == 2 and stats["success_rate"] > 0.5
+    for ep in eps:
+        label, executed = ep["actions"], ep["executed_actions"]
+        assert executed.shape == label.shape
+        np.testing.assert_array_equal(executed[:, 3:], label[:, 3:])  # rotation and gripper untouched
+        diff = executed[:, :3] - label[:, :3]
+        assert np.abs(diff).max() > 0.01
+        free = (np.abs(executed[:, :3]) < 1.0).all(-1)  # no clipping: diff is the perturbation itself
+        t = np.arange(len(label))
+        for b in np.unique(t // demos.PERTURB_HOLD):
+            rows = diff[(t // demos.PERTURB_HOLD == b) & free]
+            if len(rows) > 1:
+                np.testing.assert_allclose(rows, np.broadcast_to(rows[0], rows.shape), atol=1e-6)
+        # consecutive blocks draw afresh
+        assert not np.allclose(diff[0], diff[demos.PERTURB_HOLD])
+    back = read_robomimic_hdf5(path, extras=("states", "rewards", "dones", "executed_actions"))
+    for ep, b in zip(eps, back["demos"]):
+        np.testing.assert_array_equal(b["executed_actions"], ep["executed_actions"])
+        np.testing.assert_array_equal(b["actions"], ep["actions"])
+
+
+def test_a_perturbed_file_replays_with_its_executed_actions(perturbed_demos, cup_place_demos, tmp_path):
+    """The replay and set-point diagnostics step with what the env was stepped with. The same file with
+    its executed_actions removed (labels only) replays differently: the check can tell."""
+    from secd_jax import diagnose
+
+    env, eps, _, path = perturbed_demos
+    rep = diagnose.replay_demos(env, path, episodes=2)
+    assert rep["replay_successes"] == rep["recorded_successes"] == 2
+    cons = diagnose.data_consistency(env, path, env.obs_keys, episodes=2)
+    assert cons["ok"], cons["mismatches"]
+    assert cons["setpoint"]["update_rule_max_abs_error"] < 1e-6
+
+    labels_only = tmp_path / "labels_only.hdf5"
+    shutil.copy(path, labels_only)
+    with h5py.File(labels_only, "a") as h:
+        for name in h["data"]:
+            del h[f"data/{name}/executed_actions"]
+    cons_l = diagnose.data_consistency(env, labels_only, env.obs_keys, episodes=2)
+    assert cons_l["setpoint"]["update_rule_max_abs_error"] > 1e-3
+    rep_l = diagnose.replay_demos(env, labels_only, episodes=2)
+    assert rep_l["max_abs_obs_error_without_velocities"] > 10 * rep["max_abs_obs_error_without_velocities"]
+    # an unperturbed file records no executed_actions
+    assert all(e["executed_actions"] is None for e in cup_place_demos[1])
+    with h5py.File(cup_place_demos[3], "r") as h:
+        assert "executed_actions" not in h["data/demo_0"]
+
+
+def test_demos_cli_passes_perturb_and_records_it(monkeypatch, tmp_path):
+    """--perturb reaches generate and the file's generator metadata; robosuite tasks refuse it. No
+    physics: generate is stubbed."""
+    seen = {}
+
+    def fake_generate(env, episodes, **kw):
+        seen.update(kw)
+        return [], {"attempts": 0, "successes": 0, "success_rate": 0.0, "seconds": 0.0}
+
+    monkeypatch.setattr(demos, "generate", fake_generate)
+    monkeypatch.setattr(demos, "write_demos", lambda path, eps, meta: seen.update(meta=meta))
+    monkeypatch.setattr(demos, "env_args", lambda env: {})
+    monkeypatch.setattr(envs, "make", lambda name, **kw: object())
+    demos.main(["--task", "cup_place", "--out", str(tmp_path / "d.hdf5"), "--no-progress", "--perturb", "0.05"])
+    assert seen["perturb"] == 0.05 and seen["meta"]["generator"]["perturb"] == 0.05
+    with pytest.raises(ValueError, match="--perturb"):
+        demos.main(["--task", "robomimic/lift", "--out", str(tmp_path / "r.hdf5"), "--perturb", "0.05"])

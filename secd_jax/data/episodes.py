@@ -40,6 +40,18 @@ _DEMO_RE = re.compile(r"^demo_(\d+)$")
 # Per-step datasets of a demo group besides obs/<key> and the actions (RoboMimic's layout).
 DEMO_EXTRAS = ("states", "rewards", "dones")
 
+# What the simulator was stepped with, where it differs from the recorded labels `actions`: written by
+# `secd demos --perturb` (DART data, envs.demos.perturbed_expert). Training reads `actions`; replaying a
+# demo needs these.
+EXECUTED_ACTIONS = "executed_actions"
+
+
+def stepped_actions(demo: Mapping[str, Any]) -> np.ndarray:
+    """The actions a demo read with `extras` including EXECUTED_ACTIONS stepped its simulator with [T, Da]:
+    its executed_actions where recorded, else its actions (the two are the same in an unperturbed file)."""
+    executed = demo.get(EXECUTED_ACTIONS)
+    return np.asarray(demo["actions"] if executed is None else executed)
+
 
 class IncompleteDemoFileError(ValueError):
     """The demo file is truncated, was interrupted while being written, or is internally inconsistent."""
