@@ -157,11 +157,15 @@ def preset(name: str) -> ExperimentConfig:
         # Cup Place with the cup and coaster start regions narrowed from 12 x 24 cm to 2 x 2 cm: on 2 CPU
         # cores the full task's spread of start states is not learned in minutes (see the README's
         # Measured section); the narrowed task still needs the whole grasp-carry-place-release sequence.
+        # Expert noise 0.3 instead of 1.0: the expert's step noise (on its target and its increments) is
+        # in the recorded actions, and a generative policy learns to reproduce it. With a third of it the
+        # 5000-step job ended at 0.90 instead of 0.78 and was at 0.93 after 1000 steps
+        # (experiments/results/diagnostics/quickstart_demo_noise_cpu.json), so 3000 steps suffice.
         return ExperimentConfig(
-            task=TaskConfig(name="cup_place", num_demos=64,
+            task=TaskConfig(name="cup_place", num_demos=64, demo_noise=0.3,
                             env=(("coaster_region", (0.15, 0.17, -0.01, 0.01)), ("cup_region", (-0.09, -0.07, -0.01, 0.01)))),
             policy=SECDConfig(variant="D", num_candidates=8, network=small_net),
-            train=TrainConfig(steps=5000, batch_size=32, steps_per_iter=100, lr=3e-3, warmup=100),
+            train=TrainConfig(steps=3000, batch_size=32, steps_per_iter=100, lr=3e-3, warmup=100),
             eval=EvalConfig(num_episodes=100),
             run=RunConfig(out_dir="runs/quickstart", eval_every=10, checkpoint_every=10, videos=2),
         )
