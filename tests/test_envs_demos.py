@@ -114,13 +114,10 @@ def test_episodes_keep_post_success_steps_up_to_the_time_limit(post, want):
     assert all(e["dones"][-1] == 1 and e["dones"][:-1].sum() == 0 for e in eps)  # not 1 after the success
 
 
-@pytest.mark.parametrize("argv,want", [([], None), (["--post-success", "0"], 0), (["--post-success", "4"], 4)])
-def test_demos_cli_keeps_the_same_post_success_steps_as_a_run(monkeypatch, tmp_path, argv, want):
-    """`secd demos` once wrote demos trimmed at the success while `secd train`'s generated ones kept 10
-    steps after it: a file made by the CLI trained a different policy. Both read one default now, and
-    the file's metadata records what was kept. No physics: generate is stubbed."""
-    from secd_jax.config import TaskConfig
-
+@pytest.fixture
+def stub_generation(monkeypatch):
+    """`secd demos` with generation, writing and env construction stubbed: a dict filling with what
+    generate was called with (its keyword arguments) and the metadata written (under 'meta')."""
     seen = {}
 
     def fake_generate(env, episodes, **kw):
@@ -131,6 +128,17 @@ def test_demos_cli_keeps_the_same_post_success_steps_as_a_run(monkeypatch, tmp_p
     monkeypatch.setattr(demos, "write_demos", lambda path, eps, meta: seen.update(meta=meta))
     monkeypatch.setattr(demos, "env_args", lambda env: {})
     monkeypatch.setattr(envs, "make", lambda name, **kw: object())
+    return seen
+
+
+@pytest.mark.parametrize("argv,want", [([], None), (["--post-success", "0"], 0), (["--post-success", "4"], 4)])
+def test_demos_cli_keeps_the_same_post_success_steps_as_a_run(stub_generation, tmp_path, argv, want):
+    """`secd demos` once wrote demos trimmed at the success while `secd train`'s generated ones kept 10
+    steps after it: a file made by the CLI trained a different policy. Both read one default now, and
+    the file's metadata records what was kept. No physics: generate is stubbed."""
+    from secd_jax.config import TaskConfig
+
+    seen = stub_generation
     demos.main(["--task", "cup_place", "--out", str(tmp_path / "d.hdf5"), "--no-progress", *argv])
     expected = TaskConfig().demo_post_success if want is None else want
     assert TaskConfig().demo_post_success == demos.POST_SUCCESS_STEPS == 10
@@ -199,19 +207,10 @@ def test_a_perturbed_file_replays_with_its_executed_actions(perturbed_demos, cup
         assert "executed_actions" not in h["data/demo_0"]
 
 
-def test_demos_cli_passes_perturb_and_records_it(monkeypatch, tmp_path):
+def test_demos_cli_passes_perturb_and_records_it(stub_generation, tmp_path):
     """--perturb reaches generate and the file's generator metadata; robosuite tasks refuse it. No
     physics: generate is stubbed."""
-    seen = {}
-
-    def fake_generate(env, episodes, **kw):
-        seen.update(kw)
-        return [], {"attempts": 0, "successes": 0, "success_rate": 0.0, "seconds": 0.0}
-
-    monkeypatch.setattr(demos, "generate", fake_generate)
-    monkeypatch.setattr(demos, "write_demos", lambda path, eps, meta: seen.update(meta=meta))
-    monkeypatch.setattr(demos, "env_args", lambda env: {})
-    monkeypatch.setattr(envs, "make", lambda name, **kw: object())
+    seen = stub_generation
     demos.main(["--task", "cup_place", "--out", str(tmp_path / "d.hdf5"), "--no-progress", "--perturb", "0.05"])
     assert seen["perturb"] == 0.05 and seen["meta"]["generator"]["perturb"] == 0.05
     with pytest.raises(ValueError, match="--perturb"):
