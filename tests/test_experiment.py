@@ -9,8 +9,10 @@ Shrunk for a 2-core CPU: 32 demonstrations, 800 steps of batch 32 at lr 3e-3 wit
 size the success count is too noisy for a guard (1/32 and 7/32 were both measured with builds that
 learn), so the test checks what a learning pipeline does and a broken one (no learning, wrong
 normaliser, misaligned windows) does not: the cup is picked up in most episodes and carried towards
-the coaster. Measured on the 2-core dev machine at step 800: 21/32 episodes lifted the cup, the lifted
-cups ended a median 6 cm from the coaster's centre (start: 24 cm); an untrained policy lifts none.
+the coaster. Measured on the 2-core dev machine at step 800, with demos at the expert's full noise
+(before the quickstart took demo_noise 0.3, which this test inherits): 21/32 episodes lifted the cup,
+the lifted cups ended a median 6 cm from the coaster's centre (start: 24 cm); an untrained policy
+lifts none.
 """
 
 import json
