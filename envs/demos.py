@@ -1,7 +1,7 @@
 """Batched demonstration generation with the scripted experts, written as RoboMimic-layout HDF5 files.
 
     secd-demos --task conveyor_cup --episodes 200 --out data/conveyor.hdf5 [--batch 256] [--seed 0]
-               [--noise 1.0] [--perturb 0.3] [--set belt_speed=0.2 --set pair_prob=1.0]
+               [--noise 1.0] [--perturb 0.05] [--set belt_speed=0.2 --set pair_prob=1.0]
 
 Generation runs the compiled `jit(vmap(scan(expert -> step)))` of `envs.rollout_fn` over chunks of
 `chunk` control steps (the progress bar advances per chunk), keeps the successful episodes, trims each
@@ -40,6 +40,7 @@ import h5py
 import numpy as np
 
 from secd_jax import _io, _validate as V
+from secd_jax.data.episodes import EXECUTED_ACTIONS
 
 
 # ----------------------------------------------------------------------------------------- writing
@@ -81,8 +82,8 @@ def write_demos(path: str, episodes: list[dict], meta: dict) -> None:
                 for k, v in ep["obs"].items():
                     d.create_dataset(f"obs/{k}", data=np.asarray(v, np.float32))
                 d.create_dataset("actions", data=np.asarray(ep["actions"], np.float32))
-                if ep.get("executed_actions") is not None:
-                    d.create_dataset("executed_actions", data=np.asarray(ep["executed_actions"], np.float32))
+                if ep.get(EXECUTED_ACTIONS) is not None:
+                    d.create_dataset(EXECUTED_ACTIONS, data=np.asarray(ep[EXECUTED_ACTIONS], np.float32))
                 d.create_dataset("states", data=np.asarray(ep["states"], np.float64))
                 d.create_dataset("rewards", data=np.asarray(ep["rewards"], np.float32))
                 d.create_dataset("dones", data=np.asarray(ep["dones"], np.int64))
@@ -116,7 +117,7 @@ def _episodes_from_batch(env, traj: dict, keep_failures: bool = False, post_succ
         yield {
             "obs": env.split_obs(traj["obs"][b, :T]),
             "actions": traj["action"][b, :T],
-            "executed_actions": traj["executed"][b, :T] if "executed" in traj else None,
+            EXECUTED_ACTIONS: traj["executed"][b, :T] if "executed" in traj else None,
             "states": states,
             "rewards": traj["reward"][b, :T],
             "dones": dones,
@@ -136,6 +137,9 @@ POST_SUCCESS_STEPS = 10
 # reach, which are the states a learned policy's own errors lead to. The perturbation is a TCP offset
 # command held for PERTURB_HOLD control steps (0.2 s at 20 Hz), because a chunked policy's error
 # persists over the commands of its chunk; the rotation and gripper commands are not perturbed.
+# Measured on the quickstart it did not pay: the expert survives only small pushes (success 0.90 at
+# perturb 0.07, 0.41 at 0.1) and the policy trained on such data did worse (0.56 against 0.78 final,
+# experiments/results/diagnostics/quickstart_dart_cpu.json). Off by default.
 PERTURB_HOLD = 4
 _PERTURB_STREAM = 0x0DA27  # fold_in tag: the perturbation's keys are independent of the expert's
 

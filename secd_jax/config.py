@@ -47,8 +47,9 @@ class TaskConfig:
 
     demo_perturb: DART perturbation of the generated demonstrations (`secd demos --perturb`,
     `envs.demos.perturbed_expert`): the env is stepped with the expert's TCP command plus perturb * N(0, 1)
-    (units of the action range, held 4 control steps) while the file records the expert's own command,
-    so the data shows it correcting the off-course states a learned policy's errors lead to. 0 = none.
+    (units of the action range, held envs.demos.PERTURB_HOLD control steps) while the file records the
+    expert's own command, so the data shows it correcting the off-course states a learned policy's
+    errors lead to. 0 = none (measured on the quickstart, 0.07 made it worse: README, Task results).
 
     action_repr: what the policy's position commands mean. 'delta' = the env's own action (set-point
     increments, dpos in [-1, 1]); 'setpoint' = the absolute TCP set-point each command asks for, in
