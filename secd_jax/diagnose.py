@@ -50,7 +50,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from secd_jax.data.episodes import DEMO_EXTRAS, EXECUTED_ACTIONS, stepped_actions
+from secd_jax.data.episodes import DEMO_EXTRAS, EXECUTED_ACTIONS, read_robomimic_hdf5, stepped_actions
 
 # robosuite steps with lite physics: the observation a step returns reads the kinematics from before its
 # last physics substep, while observing a restored state forwards it first. So a RoboMimic file's
@@ -345,7 +345,6 @@ def replay_demos(env, demos_path, *, episodes: int = 8, tol: float = 1e-3, worke
     None for RoboMimic, whose state rows are the whole simulator state).
     """
     from secd_jax import evaluate
-    from secd_jax.data.episodes import read_robomimic_hdf5
 
     host = evaluate.host_simulated(env)
     f = read_robomimic_hdf5(str(demos_path), extras=_EXTRAS_STEPPED, optional=_OPTIONAL_STEPPED)
@@ -582,7 +581,6 @@ def data_consistency(env, demos_path, obs_keys: Sequence[str], *, dataset_obs_ke
     physics substep); the normaliser round trip its own float32 bound.
     """
     from secd_jax import data as data_lib, evaluate, experiment, normalizer
-    from secd_jax.data.episodes import read_robomimic_hdf5
 
     host = evaluate.host_simulated(env)
     obs_keys = tuple(obs_keys)
@@ -716,10 +714,9 @@ def placement_margin(env, demos_path, *, max_episodes: int | None = None) -> dic
     """
     if env.name != "cup_place":
         return {"env": env.name, "classified": False, "note": "placement margin is defined for cup_place"}
-    from secd_jax.data import episodes as episodes_lib
 
-    f = episodes_lib.read_robomimic_hdf5(demos_path, ("cup_pos", "goal_pos"), max_episodes=max_episodes,
-                                        extras=("rewards",), optional=())
+    f = read_robomimic_hdf5(demos_path, ("cup_pos", "goal_pos"), max_episodes=max_episodes,
+                            extras=("rewards",), optional=())
     at_success, at_end = [], []
     for ep in f["demos"]:
         cup, goal, reward = (np.asarray(ep["obs"]["cup_pos"]), np.asarray(ep["obs"]["goal_pos"]),
