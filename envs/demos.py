@@ -1,7 +1,7 @@
 """Batched demonstration generation with the scripted experts, written as RoboMimic-layout HDF5 files.
 
     secd-demos --task conveyor_cup --episodes 200 --out data/conveyor.hdf5 [--batch 256] [--seed 0]
-               [--noise 1.0] [--perturb 0.05] [--set belt_speed=0.2 --set pair_prob=1.0]
+               [--noise 0.3] [--perturb 0.05] [--set belt_speed=0.2 --set pair_prob=1.0]
 
 Generation runs the compiled `jit(vmap(scan(expert -> step)))` of `envs.rollout_fn` over chunks of
 `chunk` control steps (the progress bar advances per chunk), keeps the successful episodes, trims each
@@ -130,6 +130,17 @@ def _episodes_from_batch(env, traj: dict, keep_failures: bool = False, post_succ
 # `secd demos --post-success`, `generate` and `TaskConfig.demo_post_success`.
 POST_SUCCESS_STEPS = 10
 
+# The scripted expert's noise scale for demonstrations (`envs.experts`: per-episode parameters, 3 mm of
+# step noise on its target and 0.03 of the action range on its increments at scale 1). That noise is
+# recorded in the actions, and a generative policy learns to reproduce the spread, not only its mean:
+# at 0.3 instead of 1.0 the quickstart's 5000-step job ended at 0.90 instead of 0.78, and the FULL Cup
+# Place with the same small network reached 0.75 / 0.90 instead of 0.39 / 0.29 at steps 3000 / 6000
+# (experiments/results/diagnostics/quickstart_demo_noise_cpu.json, cup_place_full_small_cpu.json).
+# 0 / 0.1 / 0.3 did not differ within their intervals; what matters is staying well below 1.0. The
+# expert itself keeps its full-scale default (`experts.make_expert`). The one default of `secd demos
+# --noise`, `generate` and `TaskConfig.demo_noise`.
+DEMO_NOISE = 0.3
+
 
 # DART ("DART: Noise Injection for Robust Imitation Learning", Laskey et al., CoRL 2017): the env is
 # stepped with the expert's action plus a perturbation while the file records the expert's own action
@@ -169,7 +180,7 @@ def perturbed_expert(env):
     return policy
 
 
-def generate(env, episodes: int, *, batch: int = 256, seed: int = 0, noise: float = 1.0, chunk: int = 40,
+def generate(env, episodes: int, *, batch: int = 256, seed: int = 0, noise: float = DEMO_NOISE, chunk: int = 40,
              max_batches: int | None = None, progress: bool = True,
              post_success_steps: int = POST_SUCCESS_STEPS, perturb: float = 0.0) -> tuple[list[dict], dict]:
     """Roll out the expert in batches until `episodes` successful episodes are collected.
@@ -247,7 +258,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", required=True, help="output .hdf5 path")
     p.add_argument("--batch", type=int, default=256, help="parallel environments per rollout")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--noise", type=float, default=1.0, help="expert noise scale (0 = deterministic)")
+    p.add_argument("--noise", type=float, default=DEMO_NOISE,
+                   help=f"expert noise scale (0 = deterministic; default {DEMO_NOISE}, 1 = the expert's full scale)")
     p.add_argument("--chunk", type=int, default=40, help="control steps per compiled rollout call")
     p.add_argument("--post-success", type=int, default=POST_SUCCESS_STEPS, metavar="STEPS",
                    help=f"control steps kept after each episode's first success (default {POST_SUCCESS_STEPS})")

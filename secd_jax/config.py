@@ -15,7 +15,7 @@ import dataclasses
 import json
 from typing import Any, Mapping, Sequence
 
-from envs.demos import POST_SUCCESS_STEPS
+from envs.demos import DEMO_NOISE, POST_SUCCESS_STEPS
 from secd_jax import _validate as V
 from secd_jax.evaluate import EvalConfig
 from secd_jax.policies.base import BACKBONE_FIELDS, Distilled, NetworkConfig, map_backbone
@@ -32,7 +32,8 @@ class TaskConfig:
     (None = generate `num_demos` expert demonstrations into the run directory); obs_keys: obs fields the
     policy sees (None = every field of the env's observation, in its order); demo_noise: the scripted
     expert's noise scale for generated demonstrations (`envs.experts`: per-episode parameters and step
-    noise; 0 = deterministic).
+    noise; 0 = deterministic, 1 = the expert's full scale; default `envs.demos.DEMO_NOISE` = 0.3, which
+    says what it was measured on).
 
     obs_min_range / action_min_range: the range floor of the min-max normalisers (`normalizer.fit`'s
     min_range, in the data's units: metres, m/s, rotation-matrix entries, gripper closure). A dimension
@@ -64,7 +65,7 @@ class TaskConfig:
     demos: str | None = None
     num_demos: int = 100
     demo_seed: int = 0
-    demo_noise: float = 1.0
+    demo_noise: float = DEMO_NOISE
     obs_keys: tuple[str, ...] | None = None
     obs_min_range: float = 0.05
     action_min_range: float = 0.05
@@ -158,12 +159,11 @@ def preset(name: str) -> ExperimentConfig:
         # Cup Place with the cup and coaster start regions narrowed from 12 x 24 cm to 2 x 2 cm: on 2 CPU
         # cores the full task's spread of start states is not learned in minutes (see the README's
         # Measured section); the narrowed task still needs the whole grasp-carry-place-release sequence.
-        # Expert noise 0.3 instead of 1.0: the expert's step noise (on its target and its increments) is
-        # in the recorded actions, and a generative policy learns to reproduce it. With a third of it the
-        # 5000-step job ended at 0.90 instead of 0.78 and was at 0.93 after 1000 steps
-        # (experiments/results/diagnostics/quickstart_demo_noise_cpu.json), so 3000 steps suffice.
+        # 3000 steps: with the demos' expert noise at 0.3 (the default, envs.demos.DEMO_NOISE) the
+        # 5000-step job was at 0.93 after 1000 steps and ended at 0.90
+        # (experiments/results/diagnostics/quickstart_demo_noise_cpu.json).
         return ExperimentConfig(
-            task=TaskConfig(name="cup_place", num_demos=64, demo_noise=0.3,
+            task=TaskConfig(name="cup_place", num_demos=64,
                             env=(("coaster_region", (0.15, 0.17, -0.01, 0.01)), ("cup_region", (-0.09, -0.07, -0.01, 0.01)))),
             policy=SECDConfig(variant="D", num_candidates=8, network=small_net),
             train=TrainConfig(steps=3000, batch_size=32, steps_per_iter=100, lr=3e-3, warmup=100),
@@ -316,7 +316,8 @@ def _config_classes() -> dict[str, type]:
 # Settings whose default changed after runs had been saved without them: a saved config that lacks one
 # was trained with the value here, not with today's default. (A setting added with the behaviour older
 # runs already had needs no entry: its default is that behaviour.)
-SAVED_BEFORE_FIELD = {("TaskConfig", "action_repr"): "delta", ("TaskConfig", "demo_post_success"): 0}
+SAVED_BEFORE_FIELD = {("TaskConfig", "action_repr"): "delta", ("TaskConfig", "demo_post_success"): 0,
+                      ("TaskConfig", "demo_noise"): 1.0}
 
 
 def from_dict(d: Any) -> Any:

@@ -43,6 +43,17 @@ def test_demo_perturb_defaults_off_and_saved_configs_without_it_load():
     assert config.from_dict(config.to_dict(on)).task.demo_perturb == 0.05
 
 
+
+def test_a_config_saved_without_demo_noise_regenerates_at_the_old_full_scale():
+    """Runs saved before the field existed generated their demos at noise 1.0, not today's default 0.3
+    (envs.demos.DEMO_NOISE): resuming one without its demos file must make the same data again."""
+    from envs.demos import DEMO_NOISE
+
+    d = config.to_dict(config.preset("cup_place"))
+    assert d["task"]["demo_noise"] == DEMO_NOISE == 0.3
+    del d["task"]["demo_noise"]
+    assert config.from_dict(d).task.demo_noise == 1.0
+
 def test_another_task_drops_the_base_configs_env_settings():
     """The default (quickstart) narrows Cup Place's start regions; `task.name=conveyor_cup` on top of it
     used to keep them and fail with "unknown config field(s) ['coaster_region', 'cup_region'] for

@@ -14,6 +14,8 @@ import envs
 from envs import demos
 from secd_jax.data.episodes import IncompleteDemoFileError, read_robomimic_hdf5
 
+_GENERATE = demos.generate  # the real one: stub_generation replaces the module attribute
+
 pytestmark = [pytest.mark.mjx, pytest.mark.slow]
 
 
@@ -144,6 +146,28 @@ def test_demos_cli_keeps_the_same_post_success_steps_as_a_run(stub_generation, t
     assert TaskConfig().demo_post_success == demos.POST_SUCCESS_STEPS == 10
     assert seen["post_success_steps"] == expected
     assert seen["meta"]["generator"]["post_success_steps"] == expected
+
+
+
+@pytest.mark.parametrize("argv,want", [([], None), (["--noise", "1.0"], 1.0)])
+def test_demos_cli_and_every_preset_use_the_measured_expert_noise(stub_generation, tmp_path, argv, want):
+    """The paper-size presets generated their demos at the expert's full noise (1.0) after the quickstart
+    had measured 0.3 better, and on the full Cup Place 1.0 gave 0.39 / 0.29 against 0.75 / 0.90
+    (README, Task results). One default now: `secd demos`, `generate`, TaskConfig and every MJX preset.
+    No physics: generate is stubbed."""
+    import inspect
+
+    from secd_jax import config
+
+    seen = stub_generation
+    demos.main(["--task", "cup_place", "--out", str(tmp_path / "d.hdf5"), "--no-progress", *argv])
+    assert demos.DEMO_NOISE == 0.3
+    assert inspect.signature(_GENERATE).parameters["noise"].default == demos.DEMO_NOISE
+    for name in ("quickstart", "cup_place", "conveyor_cup"):
+        assert config.preset(name).task.demo_noise == demos.DEMO_NOISE, name
+    expected = demos.DEMO_NOISE if want is None else want
+    assert seen["noise"] == expected
+    assert seen["meta"]["generator"]["noise"] == expected
 
 
 @pytest.fixture(scope="module")
