@@ -108,7 +108,8 @@ def _split_state(states: np.ndarray, layout: Mapping[str, int]):
 # ------------------------------------------------------------------------------------ expert parity
 def expert_parity(env, *, num_episodes: int = 64, n_execute: int = 8, seed: int = 100_000,
                   batch: int | None = None) -> dict[str, Any]:
-    """The scripted expert (noise 1.0, as for the demonstrations) in the closed-loop evaluator vs in
+    """The scripted expert (at its full noise scale 1.0, harder than the demonstrations' default
+    `envs.demos.DEMO_NOISE`) in the closed-loop evaluator vs in
     `envs.demos.generate`, success rates side by side with 95% Wilson intervals.
 
     Both harnesses run the same expert on the same env; a gap between them is a harness bug (episode
@@ -823,7 +824,12 @@ def failure_phases(env, rollout_result: Mapping[str, Any]) -> dict[str, Any]:
                             fingers opened with the cup still lifted, or no held step preceded the release
 
     Every episode gets exactly one category. Other envs: success / failure counts only
-    (`classified` False). Also returned: the final distance statistics over all and failed episodes.
+    (`classified` False). Also returned: the final distance statistics over all and failed episodes,
+    and per episode when the cup first tipped (`tip_step`, the first step with R_zz <= 0.95, and
+    whether it was held then) and where it was first let go (`first_release_step`,
+    `first_release_distance` from the coaster in xy, `first_release_height`). `tipped_how` sums the
+    tipped episodes: those first set down (released at z <= rest + LIFT_HEIGHT before the tip) with
+    the statistics of that set-down's distance, those tipped while held, and the others.
     """
     import jax
 
@@ -862,6 +868,9 @@ def failure_phases(env, rollout_result: Mapping[str, Any]) -> dict[str, Any]:
         h = held[e, :T]
         rel = np.flatnonzero(h[:-1] & ~h[1:]) + 1  # steps at which a held cup became released
         t_rel = int(rel[-1]) if rel.size else None
+        t_first = int(rel[0]) if rel.size else None
+        tips = np.flatnonzero(rzz[e, :T] <= UPRIGHT_RZZ)
+        t_tip = int(tips[0]) if tips.size else None
         if success[e]:
             cat = "success"
         elif not lifted:
@@ -882,8 +891,16 @@ def failure_phases(env, rollout_result: Mapping[str, Any]) -> dict[str, Any]:
                          "held_at_end": bool(h[-1]), "release_step": t_rel,
                          "release_height": None if t_rel is None else float(z[t_rel] - rest),
                          "final_speed": float(np.linalg.norm(vel[e, t])),
-                         "tipped_at_end": bool(rzz[e, t] <= UPRIGHT_RZZ)})
+                         "tipped_at_end": bool(rzz[e, t] <= UPRIGHT_RZZ),
+                         "first_release_step": t_first,
+                         "first_release_distance": None if t_first is None else float(np.linalg.norm(pos[e, t_first, :2] - goal[e])),
+                         "first_release_height": None if t_first is None else float(z[t_first] - rest),
+                         "tip_step": t_tip, "tipped_while_held": None if t_tip is None else bool(h[t_tip])})
     fail = ~success
+    tipped = [ep for ep in episodes if ep["phase"] == "tipped"]
+    set_down = [ep for ep in tipped if ep["first_release_step"] is not None and ep["first_release_step"] < ep["tip_step"]
+                and ep["first_release_height"] <= LIFT_HEIGHT]
+    while_held = [ep for ep in tipped if ep["tipped_while_held"] and ep not in set_down]
 
     def stats(x):
         if x.size == 0:
@@ -895,6 +912,9 @@ def failure_phases(env, rollout_result: Mapping[str, Any]) -> dict[str, Any]:
                 "lift_height": LIFT_HEIGHT, "counts": counts,
                 "failure_fractions": {p: (counts[p] / int(fail.sum()) if fail.any() else 0.0) for p in PHASES if p != "success"},
                 "final_distance": {"all": stats(dists), "failed": stats(dists[fail])},
+                "tipped_how": {"tipped": len(tipped), "after_first_set_down": len(set_down),
+                               "first_set_down_distance": stats(np.array([ep["first_release_distance"] for ep in set_down])),
+                               "while_held": len(while_held), "other": len(tipped) - len(set_down) - len(while_held)},
                 "per_episode": episodes})
 
 
@@ -1053,6 +1073,12 @@ def _summary_lines(report: Mapping[str, Any]) -> list[str]:
         fd = fp["final_distance"]["failed"]
         where = f"; failed episodes end {fd['median'] * 100:.1f} cm (median) from the goal" if fd else ""
         lines.append(f"failure phases: {parts}{where}")
+        th = fp.get("tipped_how")
+        if th and th["tipped"]:
+            sd = th["first_set_down_distance"]
+            first = (f"{th['after_first_set_down']} after first being set down {sd['median'] * 100:.1f} cm (median) "
+                     f"from the goal ({sd['within_radius']:.0%} of those within the radius)") if sd else "none after a set-down"
+            lines.append(f"tipped cups: {first}, {th['while_held']} while held, {th['other']} otherwise")
     else:
         lines.append(f"failure phases: {fp['counts']} ({fp['note']})")
     cs = report["contact_sheets"]

@@ -85,6 +85,10 @@ def _trajectories():
                 "never_grasped"))
     # never lifted within its length (3); the rows after it (a lifted cup) must be ignored
     eps.append(([_row(up(start), OPEN, start)] * 3 + [held(high(start[:2]))] * 3, 3, False, "never_grasped"))
+    # set down 3 cm off and let go, then knocked over (the failure a policy's imprecise placement leads to)
+    off3 = GOAL + np.array([0.0, 0.03])
+    eps.append((lift + [held(low(off3)), _row(low(off3), OPEN, low(off3)), _row(low(off3), CLOSED, side, TIPPED),
+                        _row(low(off3), CLOSED, side, TIPPED)], 6, False, "tipped"))
     states = np.stack([np.stack(e[0]) for e in eps])
     return states, np.array([e[1] for e in eps]), np.array([e[2] for e in eps]), [e[3] for e in eps]
 
@@ -111,6 +115,17 @@ def test_failure_phases_classifies_hand_built_episodes():
     assert out["final_distance"]["failed"]["max"] == pytest.approx(d[~success].max(), abs=1e-6)
     released = out["per_episode"][3]
     assert released["release_step"] == 4 and released["release_height"] == pytest.approx(0.0, abs=1e-6)
+    # where a tipped cup was first let go, and when it tipped
+    dropped_high, knocked_off = out["per_episode"][4], out["per_episode"][10]
+    assert (dropped_high["first_release_step"], dropped_high["tip_step"]) == (3, 4)
+    assert dropped_high["first_release_height"] == pytest.approx(0.07, abs=1e-6) and not dropped_high["tipped_while_held"]
+    assert (knocked_off["first_release_step"], knocked_off["tip_step"]) == (3, 4)
+    assert knocked_off["first_release_distance"] == pytest.approx(0.03, abs=1e-6)
+    assert out["per_episode"][1]["tip_step"] is None and out["per_episode"][0]["first_release_step"] is None
+    th = out["tipped_how"]
+    assert (th["tipped"], th["after_first_set_down"], th["while_held"], th["other"]) == (2, 1, 0, 1)
+    assert th["first_set_down_distance"]["median"] == pytest.approx(0.03, abs=1e-6)
+    assert th["first_set_down_distance"]["within_radius"] == 0.0
 
 
 def test_failure_phases_of_other_envs_are_counts_only():
