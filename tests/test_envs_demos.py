@@ -148,7 +148,6 @@ def test_demos_cli_keeps_the_same_post_success_steps_as_a_run(stub_generation, t
     assert seen["meta"]["generator"]["post_success_steps"] == expected
 
 
-
 @pytest.mark.parametrize("argv,want", [([], None), (["--noise", "1.0"], 1.0)])
 def test_demos_cli_and_every_preset_use_the_measured_expert_noise(stub_generation, tmp_path, argv, want):
     """The paper-size presets generated their demos at the expert's full noise (1.0) after the quickstart
