@@ -22,6 +22,11 @@ Success (checked every step, latched in info["success"]): cup centre within `suc
 of the coaster centre in xy, upright (R_zz > 0.95), resting (speed < 5 cm/s, standing on the table)
 and released (fingers opened clear of it, or the TCP > 9 cm away).
 
+Recovery starts (`recovery_start_prob`, off by default; for demonstrations): an episode may start as a
+policy's off-centre set-down ends, the cup standing 2-5 cm from the coaster's centre with the open
+gripper around it, so that the expert's demonstrations show the re-grasp a policy needs after such a
+set-down and otherwise almost never sees.
+
 info: step [] int32; ctrl [7]; setpoint [3]; grip []; success/truncated [] bool; goal [2]; rng [2].
 
 Backend (`impl`, see envs/physics.py): under 'warp' the cup touches the table with its true cylinder
@@ -40,6 +45,7 @@ from envs import assets, gripper, physics
 from envs.base import Env, GripperTaskConfig, State, as_raw_key, nan_guard
 from secd_jax import _validate as V
 
+_RECOVERY_STREAM = 0x5EC0  # fold_in tag of the recovery-start draws (independent of the reset's own split)
 WARP_CONTACTS = 12  # warp buffer bounds per world, twice what the expert episodes of tests/test_envs_backends.py
 WARP_ROWS = 64  # reach (6 contacts, 29 constraint rows measured at most)
 
@@ -59,11 +65,23 @@ class CupPlaceConfig(GripperTaskConfig):
     impl: str = "jax"  # physics backend: 'jax' | 'warp' | 'auto' (warp on a GPU, jax on a CPU)
     naconmax: int | None = None  # warp: contact buffer of all worlds together (None: WARP_WORLDS worlds)
     njmax: int | None = None  # warp: constraint rows per world (None: the scene's bound)
+    # Recovery starts, for demonstrations (`secd demos --set recovery_start_prob=0.3`): with this
+    # probability an episode starts as a policy's off-centre set-down ends, the cup standing
+    # `recovery_offset` (lo, hi; m) from the coaster's centre in a random direction and the open
+    # gripper around it at grasp height, within 1 cm of its axis. The expert then re-grasps and places
+    # it, which clean demonstrations almost never show (README, Task results). 0 = off (the default;
+    # the reset is then the same program and the same random draws as without the option).
+    recovery_start_prob: float = 0.0
+    recovery_offset: tuple = (0.02, 0.05)
 
     def __post_init__(self):
         self.check_gripper_task()
         self.check_backend()
         V.check_float("success_radius", self.success_radius, low=0.0, low_inclusive=False, high=0.1)
+        V.check_float("recovery_start_prob", self.recovery_start_prob, low=0.0, high=1.0)
+        off = tuple(self.recovery_offset)
+        if len(off) != 2 or not (0.0 <= off[0] <= off[1] <= 0.1):
+            raise ValueError(f"recovery_offset must be (lo, hi) metres with 0 <= lo <= hi <= 0.1; got {self.recovery_offset!r}")
         for name in ("cup_region", "coaster_region"):
             r = getattr(self, name)
             if len(r) != 4 or not (r[0] <= r[1] and r[2] <= r[3]):
@@ -102,6 +120,8 @@ class CupPlace(Env):
         cup = gripper.cup_qpos(jnp.concatenate([cup_xy, jnp.array([assets.CUP_HALF_HEIGHT])]),
                                jax.random.uniform(k_yaw, (), minval=-jnp.pi, maxval=jnp.pi))
         home = jnp.array(cfg.gripper_home) + jax.random.uniform(k_home, (3,), minval=-0.03, maxval=0.03)
+        if cfg.recovery_start_prob > 0:  # static: the default reset keeps its program and draws
+            cup, home = self._recovery_start(jax.random.fold_in(key, _RECOVERY_STREAM), goal, cup, home)
         qpos = jnp.concatenate([home, jnp.zeros(3), jnp.full(2, assets.FINGER_OPEN), cup])
         qvel = jnp.zeros(self.mj_model.nv)
         ctrl = gripper.home_ctrl(home)
@@ -135,6 +155,20 @@ class CupPlace(Env):
         return State(data=data, obs=self._obs(qpos, qvel, goal, sp), reward=success.astype(jnp.float32),
                      done=success | truncated | nan_guard(qpos, qvel), metrics=self._metrics(info, qpos, goal),
                      info=info)
+
+    def _recovery_start(self, key, goal, cup, home):
+        """(cup qpos [7], TCP start [3]): with probability recovery_start_prob, the cup standing
+        recovery_offset from `goal` and the TCP at its grasp height within 1 cm of its axis."""
+        cfg = self.config
+        k_on, k_ang, k_r, k_tcp = jax.random.split(key, 4)
+        ang = jax.random.uniform(k_ang, (), minval=-jnp.pi, maxval=jnp.pi)
+        r = jax.random.uniform(k_r, (), minval=cfg.recovery_offset[0], maxval=cfg.recovery_offset[1])
+        xy = goal + r * jnp.stack([jnp.cos(ang), jnp.sin(ang)])
+        near_cup = cup.at[:2].set(xy)
+        tcp = jnp.concatenate([xy + jax.random.uniform(k_tcp, (2,), minval=-0.01, maxval=0.01),
+                               jnp.array([assets.CUP_HALF_HEIGHT])])
+        on = jax.random.uniform(k_on) < cfg.recovery_start_prob
+        return jnp.where(on, near_cup, cup), jnp.where(on, tcp, home)
 
     def placed(self, qpos, qvel, goal) -> jax.Array:
         """The success predicate of one step (before latching)."""
