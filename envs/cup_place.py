@@ -25,7 +25,9 @@ and released (fingers opened clear of it, or the TCP > 9 cm away).
 Recovery starts (`recovery_start_prob`, off by default; for demonstrations): an episode may start as a
 policy's off-centre set-down ends, the cup standing 2-5 cm from the coaster's centre with the open
 gripper around it, so that the expert's demonstrations show the re-grasp a policy needs after such a
-set-down and otherwise almost never sees.
+set-down and otherwise almost never sees. Measured on the CPU at 30%, it did not pay (README, Task
+results): these starts hold the gripper at grasp height, where after a policy's release it has opened
+and begun to rise.
 
 info: step [] int32; ctrl [7]; setpoint [3]; grip []; success/truncated [] bool; goal [2]; rng [2].
 
@@ -69,8 +71,9 @@ class CupPlaceConfig(GripperTaskConfig):
     # probability an episode starts as a policy's off-centre set-down ends, the cup standing
     # `recovery_offset` (lo, hi; m) from the coaster's centre in a random direction and the open
     # gripper around it at grasp height, within 1 cm of its axis. The expert then re-grasps and places
-    # it, which clean demonstrations almost never show (README, Task results). 0 = off (the default;
-    # the reset is then the same program and the same random draws as without the option).
+    # it, which clean demonstrations almost never show. At 0.3 a policy trained on them did no better
+    # (README, Task results). 0 = off (the default; the reset is then the same program and the same
+    # random draws as without the option).
     recovery_start_prob: float = 0.0
     recovery_offset: tuple = (0.02, 0.05)
 
