@@ -1,7 +1,7 @@
 """Batched demonstration generation with the scripted experts, written as RoboMimic-layout HDF5 files.
 
     secd-demos --task conveyor_cup --episodes 200 --out data/conveyor.hdf5 [--batch 256] [--seed 0]
-               [--noise 0.3] [--perturb 0.05] [--set belt_speed=0.2 --set pair_prob=1.0]
+               [--noise 0.3] [--perturb 0.05] [--grasp-offset 0.015] [--set belt_speed=0.2 --set pair_prob=1.0]
 
 Generation runs the compiled `jit(vmap(scan(expert -> step)))` of `envs.rollout_fn` over chunks of
 `chunk` control steps (the progress bar advances per chunk), keeps the successful episodes, trims each
@@ -156,7 +156,7 @@ _PERTURB_STREAM = 0x0DA27  # fold_in tag: the perturbation's keys are independen
 
 
 @functools.lru_cache(maxsize=None)
-def perturbed_expert(env):
+def perturbed_expert(env, grasp_offset: float = 0.0):
     """policy(state, key, noise, random_prob, perturb) -> (executed [10], label [10]) for `envs.rollout_fn`.
 
     label = the scripted expert's action (`envs.experts.make_expert`); executed = label with
@@ -169,7 +169,7 @@ def perturbed_expert(env):
 
     from envs.experts import make_expert
 
-    expert = make_expert(env)
+    expert = make_expert(env, grasp_offset)
 
     def policy(state, key, noise, random_prob, perturb):
         label = expert(state, key, noise, random_prob)
@@ -182,13 +182,16 @@ def perturbed_expert(env):
 
 def generate(env, episodes: int, *, batch: int = 256, seed: int = 0, noise: float = DEMO_NOISE, chunk: int = 40,
              max_batches: int | None = None, progress: bool = True,
-             post_success_steps: int = POST_SUCCESS_STEPS, perturb: float = 0.0) -> tuple[list[dict], dict]:
+             post_success_steps: int = POST_SUCCESS_STEPS, perturb: float = 0.0,
+             grasp_offset: float = 0.0) -> tuple[list[dict], dict]:
     """Roll out the expert in batches until `episodes` successful episodes are collected.
 
     post_success_steps: control steps kept after the first success (the expert's release and retreat),
     so that the demonstrations show what follows a placement, not only the step that completes it.
     perturb: DART perturbation scale (`perturbed_expert`; 0 = none). With perturb > 0 each episode's
     `actions` are the expert's labels and `executed_actions` what the env was stepped with.
+    grasp_offset: the expert grasps each cup off its axis by up to this much (m, uniform) and places it
+    compensating (`envs.experts.make_expert`; 0 = on the axis).
 
     Returns (episodes, stats) with stats = attempts, successes, success_rate, seconds.
     """
@@ -197,7 +200,7 @@ def generate(env, episodes: int, *, batch: int = 256, seed: int = 0, noise: floa
     from tqdm import tqdm
 
     import envs
-    from envs.experts import make_expert
+    from envs.experts import MAX_GRASP_OFFSET, make_expert
 
     V.check_int("episodes", episodes, min_value=1)
     V.check_int("batch", batch, min_value=1)
@@ -205,10 +208,11 @@ def generate(env, episodes: int, *, batch: int = 256, seed: int = 0, noise: floa
     V.check_float("noise", noise, low=0.0, high=10.0)
     V.check_int("post_success_steps", post_success_steps, min_value=0)
     V.check_float("perturb", perturb, low=0.0, high=2.0)
+    V.check_float("grasp_offset", grasp_offset, low=0.0, high=MAX_GRASP_OFFSET)
     horizon = env.config.episode_length
     n_chunks = -(-horizon // chunk)
     max_batches = max_batches or 4 * (-(-episodes // batch)) + 2
-    policy = perturbed_expert(env) if perturb > 0 else make_expert(env)
+    policy = perturbed_expert(env, grasp_offset) if perturb > 0 else make_expert(env, grasp_offset)
     run = envs.rollout_fn(env, policy, chunk)
     root = jax.random.PRNGKey(seed)
     out: list[dict] = []
@@ -250,6 +254,7 @@ def _parse_overrides(items: list[str]) -> dict[str, Any]:
 
 def main(argv: list[str] | None = None) -> int:
     import envs
+    from envs.experts import MAX_GRASP_OFFSET
 
     p = argparse.ArgumentParser(prog="secd-demos", description=__doc__.split("\n\n")[0])
     p.add_argument("--task", required=True, choices=envs.registered() + ROBOMIMIC_TASKS,
@@ -266,6 +271,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--perturb", type=float, default=0.0,
                    help="DART perturbation of the executed TCP commands (units of the action range, held "
                         f"{PERTURB_HOLD} steps); the file records the expert's labels (default 0 = none)")
+    p.add_argument("--grasp-offset", type=float, default=0.0, metavar="M",
+                   help="the expert grasps each cup off its axis by up to M metres (uniform, across the fingers) "
+                        f"and places it compensating, as a policy's off-centre grasp needs (default 0; at most {MAX_GRASP_OFFSET})")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="env config override")
     p.add_argument("--workers", type=int, default=None, help="robomimic tasks: worker processes (default: every core)")
     p.add_argument("--no-progress", action="store_true")
@@ -279,9 +287,10 @@ def main(argv: list[str] | None = None) -> int:
         return _robomimic_main(a, p)
     env = envs.make(a.task, **_parse_overrides(a.set))
     eps, stats = generate(env, a.episodes, batch=a.batch, seed=a.seed, noise=a.noise, chunk=a.chunk,
-                          progress=not a.no_progress, post_success_steps=a.post_success, perturb=a.perturb)
+                          progress=not a.no_progress, post_success_steps=a.post_success, perturb=a.perturb,
+                          grasp_offset=a.grasp_offset)
     meta = dict(env_args(env), generator={"seed": a.seed, "noise": a.noise, "post_success_steps": a.post_success,
-                                          "perturb": a.perturb, **stats})
+                                          "perturb": a.perturb, "grasp_offset": a.grasp_offset, **stats})
     write_demos(a.out, eps, meta)
     print(json.dumps({"out": a.out, "episodes": len(eps), **stats}))
     return 0 if len(eps) == a.episodes else 1
@@ -293,7 +302,7 @@ ROBOMIMIC_TASKS = ("robomimic/lift", "robomimic/can", "robomimic/square", "robom
 def _robomimic_main(a, parser) -> int:
     """`secd demos --task robomimic/...`: scripted robosuite episodes (envs.robomimic.demos). The MJX
     generator's --batch, --chunk, --noise, --perturb and --set do not apply and are refused."""
-    mjx_only = [f"--{n.replace('_', '-')}" for n in ("batch", "chunk", "noise", "set", "perturb")
+    mjx_only = [f"--{n.replace('_', '-')}" for n in ("batch", "chunk", "noise", "set", "perturb", "grasp_offset")
                 if getattr(a, n) != parser.get_default(n)]
     if mjx_only:
         raise ValueError(f"{', '.join(mjx_only)} apply to the MJX tasks only, not {a.task}")

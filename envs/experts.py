@@ -3,12 +3,13 @@
     expert = make_expert(env)                      # cached per env
     action = expert(state, key)                    # pure, jittable, vmappable; action [10]
     action = expert(state, key, noise, random_prob)
+    expert = make_expert(env, grasp_offset=0.01)   # grasps off-centre by up to 1 cm, places compensating
 
 Memory: none beyond the env State. The phase is re-derived every control step from the physical
 state and the actuator set-points the env already carries (`info["grip"]` is the last gripper command,
 `info["setpoint"]` the TCP set-point), so an expert needs no carried pytree of its own and recovers
 from any perturbation (a missed or dropped cup simply sends it back to the approach phase). The
-per-episode randomisation (hover/carry heights, grasp height, drop offset, speed) is drawn from
+per-episode randomisation (hover/carry heights, grasp height and offset, drop offset, speed) is drawn from
 `info["rng"]`, fixed at reset; the per-step `key` drives the step noise.
 
 Phases (pick-and-place, shared by both tasks):
@@ -58,10 +59,16 @@ def _clip_norm(x, m):
     return x * jnp.minimum(1.0, m / n)
 
 
-def _episode_params(state: State, noise: jax.Array) -> dict:
-    """Per-episode randomisation, fixed by info['rng'] (mid value +- noise * half-range)."""
+_GRASP_STREAM = 0x6A5B  # fold_in tag of the grasp-offset draw (the other parameters keep their draws)
+
+
+def _episode_params(state: State, noise: jax.Array, grasp_offset: float = 0.0) -> dict:
+    """Per-episode randomisation, fixed by info['rng'] (mid value +- noise * half-range); grasp_dx is
+    uniform in +- grasp_offset (m), independent of `noise`."""
     u = jax.random.uniform(state.info["rng"], (8,), minval=-1.0, maxval=1.0) * noise
+    u_grasp = jax.random.uniform(jax.random.fold_in(state.info["rng"], _GRASP_STREAM), (), minval=-1.0, maxval=1.0)
     return {
+        "grasp_dx": grasp_offset * u_grasp,
         "hover_z": 0.145 + 0.025 * u[0],
         "carry_z": 0.175 + 0.025 * u[1],
         "grasp_dz": 0.004 * u[2],
@@ -123,8 +130,12 @@ def pick_and_place(p, v_cur, q, g_prev, cup_pos, cup_vel, target_i, has_target, 
     # --- approach / descend / close (target cup)
     c, vc = cup_pos[target_i], cup_vel[target_i] * jnp.array([1.0, 1.0, 0.0])
     e = _norm(c[:2] - p[:2])
-    coarse = e < 0.04  # close enough to come down to the pre-grasp height
-    fine = e < 0.015  # fingers (+-2 cm clearance along y) can pass the cup rim
+    # grasp point: the cup's axis, or off it along x (the fingers close along y) by the episode's
+    # grasp_dx (`grasp_offset` demonstrations); the carry below aims the cup, not the TCP, either way
+    grasp_xy = c[:2] + jnp.stack([ep["grasp_dx"], jnp.zeros(())])
+    e_grasp = _norm(grasp_xy - p[:2])
+    coarse = e_grasp < 0.04  # close enough to come down to the pre-grasp height
+    fine = e_grasp < 0.015  # fingers (+-2 cm clearance along y) can pass the cup rim
     pre_z = CUP_TOP + 0.045  # fingertips 1.5 cm above the cup top
     grasp_z = c[2] + ep["grasp_dz"]
     hover_xy = intercept_point(c[:2], vc[:2], p[:2], ep["approach"], jnp.where(e > 0.1, 0.1, 0.0))
@@ -133,9 +144,9 @@ def pick_and_place(p, v_cur, q, g_prev, cup_pos, cup_vel, target_i, has_target, 
     hover = jnp.concatenate([hover_xy, ep["hover_z"][None]])
     follow = jnp.where(e < 0.1, 1.0, 0.0) * vc
     # the cup's current position; the velocity feed-forward in _move carries the TCP along with it
-    pre = jnp.concatenate([jnp.where(p[2] > pre_z - 0.01, c[:2], p[:2]), jnp.array([pre_z])])
-    descend = jnp.concatenate([c[:2], grasp_z[None]])
-    at_grasp = (p[2] < grasp_z + 0.008) & (e < 0.012)
+    pre = jnp.concatenate([jnp.where(p[2] > pre_z - 0.01, grasp_xy, p[:2]), jnp.array([pre_z])])
+    descend = jnp.concatenate([grasp_xy, grasp_z[None]])
+    at_grasp = (p[2] < grasp_z + 0.008) & (e_grasp < 0.012)
     aligned = coarse
     t_aligned = jnp.where(fine, descend, pre)
 
@@ -148,7 +159,7 @@ def pick_and_place(p, v_cur, q, g_prev, cup_pos, cup_vel, target_i, has_target, 
     v_open = jnp.where(opening, zeros, v_open)
     g_open = jnp.where(opening, 0.0, g_open)
 
-    closing = (q > R_GRIP + 0.012) & (e < 0.025)
+    closing = (q > R_GRIP + 0.012) & (e_grasp < 0.025)
     t_close = jnp.where(closing, descend, rise)
     v_close = jnp.where(closing, vc, zeros)
     g_close = jnp.where(closing, 1.0, 0.0)
@@ -195,14 +206,14 @@ def _to_action(state: State, env: Env, target, v_target, grip, vmax, key, noise,
     return jnp.where(use_random, rand, expert).astype(jnp.float32)
 
 
-def conveyor_expert(env: Env, state: State, key: jax.Array, noise=1.0, random_prob=0.0) -> jax.Array:
+def conveyor_expert(env: Env, state: State, key: jax.Array, noise=1.0, random_prob=0.0, grasp_offset=0.0) -> jax.Array:
     cfg, n = env.config, env.config.n_cups
     qpos, qvel, info = state.data.qpos, state.data.qvel, state.info
     cups = [gripper.cup_state(qpos, qvel, i) for i in range(n)]
     pos = jnp.stack([c[0] for c in cups])
     vel = jnp.stack([c[2] for c in cups])
     rzz = jnp.stack([c[3] for c in cups])
-    ep = _episode_params(state, noise)
+    ep = _episode_params(state, noise, grasp_offset)
     cand = info["active"] & ~info["delivered"] & ~env.in_basket(pos) & (pos[:, 0] < cfg.x_fail) & (rzz > 0.5)
     target_i = jnp.argmax(jnp.where(cand, pos[:, 0], -jnp.inf))
     # two cups side by side in the basket (along x), so the second drop does not land on the first
@@ -213,11 +224,11 @@ def conveyor_expert(env: Env, state: State, key: jax.Array, noise=1.0, random_pr
     return _to_action(state, env, target, v_target, grip, vmax, key, noise, random_prob, held)
 
 
-def cup_place_expert(env: Env, state: State, key: jax.Array, noise=1.0, random_prob=0.0) -> jax.Array:
+def cup_place_expert(env: Env, state: State, key: jax.Array, noise=1.0, random_prob=0.0, grasp_offset=0.0) -> jax.Array:
     cfg = env.config
     qpos, qvel, info = state.data.qpos, state.data.qvel, state.info
     pos, _, vel, rzz = gripper.cup_state(qpos, qvel, 0)
-    ep = _episode_params(state, noise)
+    ep = _episode_params(state, noise, grasp_offset)
     drop = (info["goal"] + 0.5 * ep["drop_off"])[None]
     # placed well enough: leave it (retreat) instead of re-grasping; the success check does the rest
     placed = (_norm(pos[:2] - info["goal"]) < 0.75 * cfg.success_radius) & (rzz > 0.95) & (pos[2] < assets.CUP_HALF_HEIGHT + 0.01)
@@ -230,15 +241,34 @@ def cup_place_expert(env: Env, state: State, key: jax.Array, noise=1.0, random_p
 _EXPERTS = {"conveyor_cup": conveyor_expert, "cup_place": cup_place_expert}
 
 
-@functools.lru_cache(maxsize=None)
-def make_expert(env: Env):
+# Largest grasp_offset accepted: the held-cup check wants the cup within 3 cm of the TCP, and a cylinder
+# of radius 3.5 cm squeezed 2 cm off its axis is held by little more than friction.
+MAX_GRASP_OFFSET = 0.02
+
+
+def make_expert(env: Env, grasp_offset: float = 0.0):
     """expert(state, key, noise=1.0, random_prob=0.0) -> action [10] for `env` (one cached function per
-    env, so rollouts built on it share their compiled programs)."""
+    (env, grasp_offset), so rollouts built on it share their compiled programs).
+
+    grasp_offset (m, default 0): each episode grasps the cup off its axis along x (across the fingers'
+    closing direction) by a uniform draw in +- grasp_offset, fixed by info["rng"], and carries it to the
+    goal aimed by the cup, not the TCP. A learned policy's grasp lands off-centre like this; clean
+    demonstrations (offset std 0.4 mm) never show how the placement compensates for it.
+    """
     if env.name not in _EXPERTS:
         raise ValueError(f"no scripted expert for env {env.name!r}; available: {', '.join(_EXPERTS)}")
+    grasp_offset = float(grasp_offset)
+    if not 0.0 <= grasp_offset <= MAX_GRASP_OFFSET:
+        raise ValueError(f"grasp_offset must lie in [0, {MAX_GRASP_OFFSET}] m; got {grasp_offset!r}")
+    return _cached_expert(env, grasp_offset)  # one cache key however the offset was passed
+
+
+@functools.lru_cache(maxsize=None)
+def _cached_expert(env: Env, grasp_offset: float):
     fn = _EXPERTS[env.name]
 
     def expert(state: State, key: jax.Array, noise=1.0, random_prob=0.0) -> jax.Array:
-        return fn(env, state, key, jnp.asarray(noise, jnp.float32), jnp.asarray(random_prob, jnp.float32))
+        return fn(env, state, key, jnp.asarray(noise, jnp.float32), jnp.asarray(random_prob, jnp.float32),
+                  grasp_offset)
 
     return expert

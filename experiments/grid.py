@@ -381,8 +381,9 @@ def cell_config(spec: GridSpec, cell: Cell):
     if cfg.task.demos is None:  # cells of the same demonstration settings share one generated file
         task = config_lib.to_dict(cfg.task)
         key = {k: task[k] for k in ("name", "env", "num_demos", "demo_seed", "demo_noise", "demo_post_success")}
-        if cfg.task.demo_perturb:  # only when set, so the files of unperturbed grids keep their names
-            key["demo_perturb"] = task["demo_perturb"]
+        for opt in ("demo_perturb", "demo_grasp_offset"):  # only when set, so older grids' files keep their names
+            if task[opt]:
+                key[opt] = task[opt]
         digest = hashlib.sha1(json.dumps(key, sort_keys=True).encode()).hexdigest()[:10]
         path = shared_demos_dir(spec) / f"{cfg.task.name}-{digest}" / "demos.hdf5"
         cfg = dataclasses.replace(cfg, task=dataclasses.replace(cfg.task, demos=str(path)))

@@ -16,6 +16,7 @@ import json
 from typing import Any, Mapping, Sequence
 
 from envs.demos import DEMO_NOISE, POST_SUCCESS_STEPS
+from envs.experts import MAX_GRASP_OFFSET
 from secd_jax import _validate as V
 from secd_jax.evaluate import EvalConfig
 from secd_jax.policies.base import BACKBONE_FIELDS, Distilled, NetworkConfig, map_backbone
@@ -52,6 +53,11 @@ class TaskConfig:
     expert's own command, so the data shows it correcting the off-course states a learned policy's
     errors lead to. 0 = none (measured on the quickstart, 0.07 made it worse: README, Task results).
 
+    demo_grasp_offset: the generated demonstrations grasp each cup off its axis by a uniform draw in
+    +- this (m, across the fingers) and place it compensating (`secd demos --grasp-offset`,
+    `envs.experts.make_expert`). A learned policy's grasp lands off-centre and the placement must
+    correct for where the cup sits in the fingers; on-axis demonstrations never show that.
+
     action_repr: what the policy's position commands mean. 'delta' = the env's own action (set-point
     increments, dpos in [-1, 1]); 'setpoint' = the absolute TCP set-point each command asks for, in
     metres (`envs.gripper.setpoint_actions`; the evaluator turns each executed one back into the env's
@@ -72,6 +78,7 @@ class TaskConfig:
     action_repr: str = "setpoint"
     demo_post_success: int = POST_SUCCESS_STEPS
     demo_perturb: float = 0.0
+    demo_grasp_offset: float = 0.0
 
     def __post_init__(self):
         if isinstance(self.env, Mapping):
@@ -83,6 +90,7 @@ class TaskConfig:
         V.check_float("task.action_min_range", self.action_min_range, low=0.0)
         V.check_int("task.demo_post_success", self.demo_post_success, min_value=0)
         V.check_float("task.demo_perturb", self.demo_perturb, low=0.0, high=2.0)
+        V.check_float("task.demo_grasp_offset", self.demo_grasp_offset, low=0.0, high=MAX_GRASP_OFFSET)
         if self.action_repr not in ACTION_REPRS:
             raise ValueError(f"task.action_repr must be one of {', '.join(ACTION_REPRS)}; got {self.action_repr!r}")
         if self.obs_keys is not None:

@@ -80,7 +80,8 @@ def ensure_demos(cfg: config_lib.ExperimentConfig, env, run_dir: pathlib.Path) -
     log(f"generating {cfg.task.num_demos} expert demonstrations of {env.name} -> {path}")
     episodes, stats = demos.generate(env, cfg.task.num_demos, batch=min(64, cfg.task.num_demos), seed=cfg.task.demo_seed,
                                      noise=cfg.task.demo_noise, progress=cfg.run.progress,
-                                     post_success_steps=cfg.task.demo_post_success, perturb=cfg.task.demo_perturb)
+                                     post_success_steps=cfg.task.demo_post_success, perturb=cfg.task.demo_perturb,
+                                     grasp_offset=cfg.task.demo_grasp_offset)
     demos.write_demos(str(path), episodes, demos.env_args(env))
     log(f"expert success rate {stats['success_rate']:.2f} over {stats['attempts']} attempts ({stats['seconds']:.0f} s)")
     return path

@@ -20,9 +20,10 @@ CHUNK = 40  # control steps per compiled rollout call
 DOCUMENTED_OBS = {"conveyor_cup": 28, "cup_place": 22}
 
 
-def rollout(env, keys_seed: int, n_steps: int, random_prob: float, noise: float = 1.0):
-    """Shared batched rollout of BATCH envs (reset + n_steps) -> (final states, traj [B, n_steps, ...])."""
-    run = envs.rollout_fn(env, make_expert(env), CHUNK)
+def rollout(env, keys_seed: int, n_steps: int, random_prob: float, noise: float = 1.0, expert=None):
+    """Shared batched rollout of BATCH envs (reset + n_steps) -> (final states, traj [B, n_steps, ...]);
+    expert: the policy (default `make_expert(env)`)."""
+    run = envs.rollout_fn(env, expert or make_expert(env), CHUNK)
     root = jax.random.PRNGKey(keys_seed)
     states = envs.batch_reset(env, jax.random.split(root, BATCH))
     args = (jnp.full(BATCH, noise, jnp.float32), jnp.full(BATCH, random_prob, jnp.float32))

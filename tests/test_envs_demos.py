@@ -238,3 +238,25 @@ def test_demos_cli_passes_perturb_and_records_it(stub_generation, tmp_path):
     assert seen["perturb"] == 0.05 and seen["meta"]["generator"]["perturb"] == 0.05
     with pytest.raises(ValueError, match="--perturb"):
         demos.main(["--task", "robomimic/lift", "--out", str(tmp_path / "r.hdf5"), "--perturb", "0.05"])
+
+
+def test_demos_cli_passes_grasp_offset_and_records_it(stub_generation, tmp_path):
+    """--grasp-offset reaches generate and the file's generator metadata (0 by default); out-of-range
+    values and robosuite tasks are refused. No physics: generate is stubbed."""
+    seen = stub_generation
+    demos.main(["--task", "cup_place", "--out", str(tmp_path / "a.hdf5"), "--no-progress"])
+    assert seen["grasp_offset"] == 0.0 and seen["meta"]["generator"]["grasp_offset"] == 0.0
+    demos.main(["--task", "cup_place", "--out", str(tmp_path / "d.hdf5"), "--no-progress", "--grasp-offset", "0.015"])
+    assert seen["grasp_offset"] == 0.015 and seen["meta"]["generator"]["grasp_offset"] == 0.015
+    with pytest.raises(ValueError, match="--grasp-offset"):
+        demos.main(["--task", "robomimic/lift", "--out", str(tmp_path / "r.hdf5"), "--grasp-offset", "0.01"])
+
+
+def test_generate_and_task_config_refuse_a_grasp_offset_out_of_range():
+    from secd_jax.config import TaskConfig
+
+    with pytest.raises(ValueError, match="grasp_offset"):
+        demos.generate(envs.make("cup_place"), 1, grasp_offset=0.05)
+    with pytest.raises(ValueError, match="demo_grasp_offset"):
+        TaskConfig(demo_grasp_offset=-0.01)
+    assert TaskConfig().demo_grasp_offset == 0.0
