@@ -827,7 +827,9 @@ def failure_phases(env, rollout_result: Mapping[str, Any]) -> dict[str, Any]:
     (`classified` False). Also returned: the final distance statistics over all and failed episodes,
     and per episode when the cup first tipped (`tip_step`, the first step with R_zz <= 0.95, and
     whether it was held then) and where it was first let go (`first_release_step`,
-    `first_release_distance` from the coaster in xy, `first_release_height`). `tipped_how` sums the
+    `first_release_distance` from the coaster in xy, `first_release_height`, and the TCP's
+    `first_release_tcp_distance` / `first_release_tcp_error`, with `grasp_offset`, the cup's xy offset
+    from the TCP on the last held step); `set_down` (`_set_down`) sums those first set-downs. `tipped_how` sums the
     tipped episodes: those first set down (released at z <= rest + LIFT_HEIGHT before the tip) with
     the statistics of that set-down's distance, those tipped while held, and the others.
     """
@@ -895,6 +897,10 @@ def failure_phases(env, rollout_result: Mapping[str, Any]) -> dict[str, Any]:
                          "first_release_step": t_first,
                          "first_release_distance": None if t_first is None else float(np.linalg.norm(pos[e, t_first, :2] - goal[e])),
                          "first_release_height": None if t_first is None else float(z[t_first] - rest),
+                         "first_release_tcp_distance": None if t_first is None else float(np.linalg.norm(qpos[e, t_first, :2] - goal[e])),
+                         # where the cup sat in the fingers on the last held step: cup xy - TCP xy
+                         "grasp_offset": None if t_first is None else (pos[e, t_first - 1, :2] - qpos[e, t_first - 1, :2]).tolist(),
+                         "first_release_tcp_error": None if t_first is None else (qpos[e, t_first, :2] - goal[e]).tolist(),
                          "tip_step": t_tip, "tipped_while_held": None if t_tip is None else bool(h[t_tip])})
     fail = ~success
     tipped = [ep for ep in episodes if ep["phase"] == "tipped"]
@@ -912,10 +918,49 @@ def failure_phases(env, rollout_result: Mapping[str, Any]) -> dict[str, Any]:
                 "lift_height": LIFT_HEIGHT, "counts": counts,
                 "failure_fractions": {p: (counts[p] / int(fail.sum()) if fail.any() else 0.0) for p in PHASES if p != "success"},
                 "final_distance": {"all": stats(dists), "failed": stats(dists[fail])},
+                "set_down": _set_down(episodes, radius),
                 "tipped_how": {"tipped": len(tipped), "after_first_set_down": len(set_down),
                                "first_set_down_distance": stats(np.array([ep["first_release_distance"] for ep in set_down])),
                                "while_held": len(while_held), "other": len(tipped) - len(set_down) - len(while_held)},
                 "per_episode": episodes})
+
+
+def _set_down(episodes: Sequence[Mapping[str, Any]], radius: float) -> dict[str, Any] | None:
+    """Where the first set-downs (first release at z <= rest + LIFT_HEIGHT) landed, and how much of the
+    cup's error is the TCP's and how much where the cup sat in the fingers.
+
+    cup_distance / tcp_distance: medians and 90th percentiles (m) of the cup's and the TCP's xy distance
+    from the coaster; grasp_offset: of |cup xy - TCP xy| on the last held step; beyond_radius (then
+    success / tipped): the cups set down outside the success radius and what became of them.
+    compensation [2]: per axis, the least-squares slope of the TCP's error (TCP - goal) on the grasp
+    offset; -1 means the placement moves the TCP to put the CUP on the goal, 0 that it aims the TCP and
+    ignores where the cup sits (None below 5 set-downs or without spread in the offset).
+    """
+    sd = [ep for ep in episodes if ep["first_release_step"] is not None and ep["first_release_height"] <= LIFT_HEIGHT]
+    if not sd:
+        return None
+    cup = np.array([ep["first_release_distance"] for ep in sd])
+    tcp = np.array([ep["first_release_tcp_distance"] for ep in sd])
+    off = np.array([ep["grasp_offset"] for ep in sd])
+    err = np.array([ep["first_release_tcp_error"] for ep in sd])
+    beyond = cup >= radius
+    phases = np.array([ep["phase"] for ep in sd])
+
+    def q(x):
+        return {"median": float(np.median(x)), "p90": float(np.percentile(x, 90))}
+
+    comp = None
+    if len(sd) >= 5:
+        comp = []
+        for j in range(2):
+            spread = off[:, j].std()
+            comp.append(None if spread < 1e-4 else float(np.polyfit(off[:, j], err[:, j], 1)[0]))
+    return {"set_downs": len(sd), "cup_distance": q(cup), "tcp_distance": q(tcp),
+            "grasp_offset": q(np.linalg.norm(off, axis=-1)), "grasp_offset_mean": off.mean(0).tolist(),
+            "grasp_offset_std": off.std(0).tolist(), "beyond_radius": int(beyond.sum()),
+            "beyond_radius_then_success": int((beyond & (phases == "success")).sum()),
+            "beyond_radius_then_tipped": int((beyond & (phases == "tipped")).sum()),
+            "compensation": comp}
 
 
 # -------------------------------------------------------------------------------- learning curves
@@ -1079,6 +1124,14 @@ def _summary_lines(report: Mapping[str, Any]) -> list[str]:
             first = (f"{th['after_first_set_down']} after first being set down {sd['median'] * 100:.1f} cm (median) "
                      f"from the goal ({sd['within_radius']:.0%} of those within the radius)") if sd else "none after a set-down"
             lines.append(f"tipped cups: {first}, {th['while_held']} while held, {th['other']} otherwise")
+        sdn = fp.get("set_down")
+        if sdn:
+            comp = ", ".join("n/a" if c is None else f"{c:+.2f}" for c in sdn["compensation"] or [None, None])
+            lines.append(f"first set-downs: {sdn['set_downs']}, cup {sdn['cup_distance']['median'] * 100:.2f} cm (median) from "
+                         f"the goal, TCP {sdn['tcp_distance']['median'] * 100:.2f} cm, cup {sdn['grasp_offset']['median'] * 100:.2f} cm "
+                         f"off the TCP; {sdn['beyond_radius']} beyond the radius ({sdn['beyond_radius_then_success']} then placed, "
+                         f"{sdn['beyond_radius_then_tipped']} tipped); TCP-error slope on the grasp offset x / y {comp} "
+                         "(-1 = compensates)")
     else:
         lines.append(f"failure phases: {fp['counts']} ({fp['note']})")
     cs = report["contact_sheets"]

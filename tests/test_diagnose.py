@@ -576,3 +576,39 @@ def test_env_config_fields_a_demo_file_predates_count_only_when_not_default():
     warp_env = types.SimpleNamespace(config=dataclasses.replace(cfg, impl="warp"))
     assert diagnose._env_meta(warp_env, {"env_kwargs": old_file}) == ["impl"]
     assert diagnose._env_meta(env, {"env_kwargs": {**old_file, "episode_length": 7}}) == ["episode_length"]
+
+
+def test_set_down_splits_the_cup_error_into_the_tcp_error_and_the_grasp_offset():
+    """Hand-built set-downs: the cup held d_i off the TCP along x, the TCP put down either at the goal
+    (ignoring the offset: the cup lands d_i off, slope 0) or at goal - d_i (compensating: the cup lands
+    on the goal, slope -1). The decomposition that found the full Cup Place's set-down bias."""
+    env = envs.make("cup_place")
+    offsets = [-0.015, -0.008, 0.0, 0.006, 0.012, 0.021]
+    for compensate, slope in ((False, 0.0), (True, -1.0)):
+        rows, lengths = [], []
+        for d in offsets:
+            shift = np.array([d, 0.0])
+            tcp_xy = GOAL - shift if compensate else GOAL
+            start = np.array([-0.08, 0.0, REST])
+            hi = np.array([*(tcp_xy + shift), REST + 0.07])
+            lo = np.array([*(tcp_xy + shift), REST])
+            ep = [_row(start, CLOSED, start), _row(np.array([*tcp_xy, REST + 0.07]), CLOSED, hi),
+                  _row(np.array([*tcp_xy, REST]), CLOSED, lo), _row(np.array([*tcp_xy, REST]), OPEN, lo),
+                  _row(np.array([*tcp_xy, REST + 0.1]), OPEN, lo)]
+            rows.append(np.stack(ep)); lengths.append(5)
+        success = np.array([compensate or abs(d) < 0.02 for d in offsets])
+        out = diagnose.failure_phases(env, {"states": np.stack(rows), "length": np.array(lengths), "success": success})
+        sd = out["set_down"]
+        json.dumps(out)
+        assert sd["set_downs"] == len(offsets)
+        assert sd["compensation"][0] == pytest.approx(slope, abs=1e-4) and sd["compensation"][1] is None
+        assert sd["grasp_offset"]["median"] == pytest.approx(np.median(np.abs(offsets)), abs=1e-6)
+        if compensate:
+            assert sd["cup_distance"]["median"] == pytest.approx(0.0, abs=1e-6)
+            assert sd["tcp_distance"]["median"] == pytest.approx(np.median(np.abs(offsets)), abs=1e-6)
+            assert sd["beyond_radius"] == 0
+        else:
+            assert sd["tcp_distance"]["median"] == pytest.approx(0.0, abs=1e-6)
+            assert sd["beyond_radius"] == 1  # the 2.1 cm one
+        ep0 = out["per_episode"][0]
+        np.testing.assert_allclose(ep0["grasp_offset"], [offsets[0], 0.0], atol=1e-6)
