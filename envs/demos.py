@@ -12,7 +12,7 @@ one after its first success step, and writes them in the RoboMimic layout:
   data/demo_i               attrs: num_samples; datasets:
       obs/<key> [T, size]   one dataset per observation field (see the env module docstring)
       actions   [T, 10]     the action taken at step t (with --perturb: the expert's label at step t)
-      executed_actions [T, 10]  only with --perturb > 0: the perturbed action the env was stepped with
+      executed_actions [T, 10]  only with --perturb > 0 or a centred-label --grasp-offset: the action the env was stepped with
       states    [T, S]      simulator state before step t: concat(qpos, qvel, mocap_pos) (layout in
                             env_args["state_layout"]; RoboMimic stores MuJoCo's flat state here)
       rewards   [T]         reward after step t (1.0 once the task is solved)
@@ -156,34 +156,45 @@ _PERTURB_STREAM = 0x0DA27  # fold_in tag: the perturbation's keys are independen
 
 
 @functools.lru_cache(maxsize=None)
-def perturbed_expert(env, grasp_offset: float = 0.0):
+def perturbed_expert(env, grasp_offset: float = 0.0, centred_labels: bool = False):
     """policy(state, key, noise, random_prob, perturb) -> (executed [10], label [10]) for `envs.rollout_fn`.
 
     label = the scripted expert's action (`envs.experts.make_expert`); executed = label with
     perturb * N(0, 1) added to its dpos (units of the action range, clipped to [-1, 1]), the same draw
     for the PERTURB_HOLD steps of a block (keyed on the episode's info["rng"] and info["step"] //
     PERTURB_HOLD, so it needs no carried state). perturb = 0 executes the label itself.
+
+    grasp_offset: the executed expert grasps off the cup's axis (`make_expert(env, grasp_offset)`).
+    centred_labels: the label is then the on-axis expert's action in the same state and with the same
+    key, DART for the grasp: the approach is labelled towards the axis (and a close that far off it as
+    "not yet") while the env goes to the offset grasp; once the cup is held both experts act alike
+    (the carry aims the cup wherever it sits), so the labels show the placement compensating.
     """
     import jax
     import jax.numpy as jnp
 
     from envs.experts import make_expert
 
-    expert = make_expert(env, grasp_offset)
+    actor = make_expert(env, grasp_offset)
+    labeller = make_expert(env, 0.0) if centred_labels else actor
 
     def policy(state, key, noise, random_prob, perturb):
-        label = expert(state, key, noise, random_prob)
+        acted = actor(state, key, noise, random_prob)
+        label = labeller(state, key, noise, random_prob)
         k = jax.random.fold_in(jax.random.fold_in(state.info["rng"], _PERTURB_STREAM), state.info["step"] // PERTURB_HOLD)
-        dpos = jnp.clip(label[:3] + perturb * jax.random.normal(k, (3,)), -1.0, 1.0)
-        return jnp.concatenate([dpos, label[3:]]).astype(label.dtype), label
+        dpos = jnp.clip(acted[:3] + perturb * jax.random.normal(k, (3,)), -1.0, 1.0)
+        return jnp.concatenate([dpos, acted[3:]]).astype(label.dtype), label
 
     return policy
+
+
+GRASP_LABELS = ("centred", "executed")
 
 
 def generate(env, episodes: int, *, batch: int = 256, seed: int = 0, noise: float = DEMO_NOISE, chunk: int = 40,
              max_batches: int | None = None, progress: bool = True,
              post_success_steps: int = POST_SUCCESS_STEPS, perturb: float = 0.0,
-             grasp_offset: float = 0.0) -> tuple[list[dict], dict]:
+             grasp_offset: float = 0.0, grasp_labels: str = "centred") -> tuple[list[dict], dict]:
     """Roll out the expert in batches until `episodes` successful episodes are collected.
 
     post_success_steps: control steps kept after the first success (the expert's release and retreat),
@@ -191,7 +202,9 @@ def generate(env, episodes: int, *, batch: int = 256, seed: int = 0, noise: floa
     perturb: DART perturbation scale (`perturbed_expert`; 0 = none). With perturb > 0 each episode's
     `actions` are the expert's labels and `executed_actions` what the env was stepped with.
     grasp_offset: the expert grasps each cup off its axis by up to this much (m, uniform) and places it
-    compensating (`envs.experts.make_expert`; 0 = on the axis).
+    compensating (`envs.experts.make_expert`; 0 = on the axis). grasp_labels: 'centred' records the
+    on-axis expert's actions as the labels (`perturbed_expert(centred_labels=True)`, with
+    `executed_actions`), 'executed' the off-axis expert's own.
 
     Returns (episodes, stats) with stats = attempts, successes, success_rate, seconds.
     """
@@ -209,10 +222,14 @@ def generate(env, episodes: int, *, batch: int = 256, seed: int = 0, noise: floa
     V.check_int("post_success_steps", post_success_steps, min_value=0)
     V.check_float("perturb", perturb, low=0.0, high=2.0)
     V.check_float("grasp_offset", grasp_offset, low=0.0, high=MAX_GRASP_OFFSET)
+    if grasp_labels not in GRASP_LABELS:
+        raise ValueError(f"grasp_labels must be one of {', '.join(GRASP_LABELS)}; got {grasp_labels!r}")
     horizon = env.config.episode_length
     n_chunks = -(-horizon // chunk)
     max_batches = max_batches or 4 * (-(-episodes // batch)) + 2
-    policy = perturbed_expert(env, grasp_offset) if perturb > 0 else make_expert(env, grasp_offset)
+    centred = grasp_offset > 0 and grasp_labels == "centred"
+    labelled = perturb > 0 or centred  # executed and recorded actions differ: the file keeps both
+    policy = perturbed_expert(env, grasp_offset, centred) if labelled else make_expert(env, grasp_offset)
     run = envs.rollout_fn(env, policy, chunk)
     root = jax.random.PRNGKey(seed)
     out: list[dict] = []
@@ -223,7 +240,7 @@ def generate(env, episodes: int, *, batch: int = 256, seed: int = 0, noise: floa
         kb = jax.random.fold_in(root, bi)
         states = envs.batch_reset(env, jax.random.split(jax.random.fold_in(kb, 0), batch))
         args = (jnp.full(batch, noise, jnp.float32), jnp.zeros(batch, jnp.float32))
-        if perturb > 0:
+        if labelled:
             args += (jnp.full(batch, perturb, jnp.float32),)
         parts = []
         for ci in range(n_chunks):
@@ -274,6 +291,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--grasp-offset", type=float, default=0.0, metavar="M",
                    help="the expert grasps each cup off its axis by up to M metres (uniform, across the fingers) "
                         f"and places it compensating, as a policy's off-centre grasp needs (default 0; at most {MAX_GRASP_OFFSET})")
+    p.add_argument("--grasp-labels", choices=GRASP_LABELS, default="centred",
+                   help="with --grasp-offset: record the on-axis expert's actions as labels (centred, DART for the "
+                        "grasp; the file keeps executed_actions) or the off-axis expert's own (executed)")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="env config override")
     p.add_argument("--workers", type=int, default=None, help="robomimic tasks: worker processes (default: every core)")
     p.add_argument("--no-progress", action="store_true")
@@ -288,9 +308,10 @@ def main(argv: list[str] | None = None) -> int:
     env = envs.make(a.task, **_parse_overrides(a.set))
     eps, stats = generate(env, a.episodes, batch=a.batch, seed=a.seed, noise=a.noise, chunk=a.chunk,
                           progress=not a.no_progress, post_success_steps=a.post_success, perturb=a.perturb,
-                          grasp_offset=a.grasp_offset)
+                          grasp_offset=a.grasp_offset, grasp_labels=a.grasp_labels)
     meta = dict(env_args(env), generator={"seed": a.seed, "noise": a.noise, "post_success_steps": a.post_success,
-                                          "perturb": a.perturb, "grasp_offset": a.grasp_offset, **stats})
+                                          "perturb": a.perturb, "grasp_offset": a.grasp_offset,
+                                          "grasp_labels": a.grasp_labels if a.grasp_offset else None, **stats})
     write_demos(a.out, eps, meta)
     print(json.dumps({"out": a.out, "episodes": len(eps), **stats}))
     return 0 if len(eps) == a.episodes else 1
@@ -302,7 +323,7 @@ ROBOMIMIC_TASKS = ("robomimic/lift", "robomimic/can", "robomimic/square", "robom
 def _robomimic_main(a, parser) -> int:
     """`secd demos --task robomimic/...`: scripted robosuite episodes (envs.robomimic.demos). The MJX
     generator's --batch, --chunk, --noise, --perturb and --set do not apply and are refused."""
-    mjx_only = [f"--{n.replace('_', '-')}" for n in ("batch", "chunk", "noise", "set", "perturb", "grasp_offset")
+    mjx_only = [f"--{n.replace('_', '-')}" for n in ("batch", "chunk", "noise", "set", "perturb", "grasp_offset", "grasp_labels")
                 if getattr(a, n) != parser.get_default(n)]
     if mjx_only:
         raise ValueError(f"{', '.join(mjx_only)} apply to the MJX tasks only, not {a.task}")

@@ -384,6 +384,8 @@ def cell_config(spec: GridSpec, cell: Cell):
         for opt in ("demo_perturb", "demo_grasp_offset"):  # only when set, so older grids' files keep their names
             if task[opt]:
                 key[opt] = task[opt]
+        if task["demo_grasp_offset"]:
+            key["demo_grasp_labels"] = task["demo_grasp_labels"]
         digest = hashlib.sha1(json.dumps(key, sort_keys=True).encode()).hexdigest()[:10]
         path = shared_demos_dir(spec) / f"{cfg.task.name}-{digest}" / "demos.hdf5"
         cfg = dataclasses.replace(cfg, task=dataclasses.replace(cfg.task, demos=str(path)))

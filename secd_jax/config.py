@@ -15,7 +15,7 @@ import dataclasses
 import json
 from typing import Any, Mapping, Sequence
 
-from envs.demos import DEMO_NOISE, POST_SUCCESS_STEPS
+from envs.demos import DEMO_NOISE, GRASP_LABELS, POST_SUCCESS_STEPS
 from envs.experts import MAX_GRASP_OFFSET
 from secd_jax import _validate as V
 from secd_jax.evaluate import EvalConfig
@@ -57,6 +57,8 @@ class TaskConfig:
     +- this (m, across the fingers) and place it compensating (`secd demos --grasp-offset`,
     `envs.experts.make_expert`). A learned policy's grasp lands off-centre and the placement must
     correct for where the cup sits in the fingers; on-axis demonstrations never show that.
+    demo_grasp_labels: 'centred' labels those demonstrations with the on-axis expert's actions (DART for
+    the grasp: `envs.demos.perturbed_expert`), 'executed' with the off-axis expert's own.
 
     action_repr: what the policy's position commands mean. 'delta' = the env's own action (set-point
     increments, dpos in [-1, 1]); 'setpoint' = the absolute TCP set-point each command asks for, in
@@ -79,6 +81,7 @@ class TaskConfig:
     demo_post_success: int = POST_SUCCESS_STEPS
     demo_perturb: float = 0.0
     demo_grasp_offset: float = 0.0
+    demo_grasp_labels: str = "centred"
 
     def __post_init__(self):
         if isinstance(self.env, Mapping):
@@ -91,6 +94,8 @@ class TaskConfig:
         V.check_int("task.demo_post_success", self.demo_post_success, min_value=0)
         V.check_float("task.demo_perturb", self.demo_perturb, low=0.0, high=2.0)
         V.check_float("task.demo_grasp_offset", self.demo_grasp_offset, low=0.0, high=MAX_GRASP_OFFSET)
+        if self.demo_grasp_labels not in GRASP_LABELS:
+            raise ValueError(f"task.demo_grasp_labels must be one of {', '.join(GRASP_LABELS)}; got {self.demo_grasp_labels!r}")
         if self.action_repr not in ACTION_REPRS:
             raise ValueError(f"task.action_repr must be one of {', '.join(ACTION_REPRS)}; got {self.action_repr!r}")
         if self.obs_keys is not None:

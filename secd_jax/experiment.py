@@ -81,7 +81,7 @@ def ensure_demos(cfg: config_lib.ExperimentConfig, env, run_dir: pathlib.Path) -
     episodes, stats = demos.generate(env, cfg.task.num_demos, batch=min(64, cfg.task.num_demos), seed=cfg.task.demo_seed,
                                      noise=cfg.task.demo_noise, progress=cfg.run.progress,
                                      post_success_steps=cfg.task.demo_post_success, perturb=cfg.task.demo_perturb,
-                                     grasp_offset=cfg.task.demo_grasp_offset)
+                                     grasp_offset=cfg.task.demo_grasp_offset, grasp_labels=cfg.task.demo_grasp_labels)
     demos.write_demos(str(path), episodes, demos.env_args(env))
     log(f"expert success rate {stats['success_rate']:.2f} over {stats['attempts']} attempts ({stats['seconds']:.0f} s)")
     return path

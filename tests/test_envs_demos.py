@@ -248,6 +248,10 @@ def test_demos_cli_passes_grasp_offset_and_records_it(stub_generation, tmp_path)
     assert seen["grasp_offset"] == 0.0 and seen["meta"]["generator"]["grasp_offset"] == 0.0
     demos.main(["--task", "cup_place", "--out", str(tmp_path / "d.hdf5"), "--no-progress", "--grasp-offset", "0.015"])
     assert seen["grasp_offset"] == 0.015 and seen["meta"]["generator"]["grasp_offset"] == 0.015
+    assert seen["grasp_labels"] == "centred" == seen["meta"]["generator"]["grasp_labels"]
+    demos.main(["--task", "cup_place", "--out", str(tmp_path / "e.hdf5"), "--no-progress", "--grasp-offset", "0.015",
+                "--grasp-labels", "executed"])
+    assert seen["grasp_labels"] == "executed"
     with pytest.raises(ValueError, match="--grasp-offset"):
         demos.main(["--task", "robomimic/lift", "--out", str(tmp_path / "r.hdf5"), "--grasp-offset", "0.01"])
 
@@ -259,4 +263,34 @@ def test_generate_and_task_config_refuse_a_grasp_offset_out_of_range():
         demos.generate(envs.make("cup_place"), 1, grasp_offset=0.05)
     with pytest.raises(ValueError, match="demo_grasp_offset"):
         TaskConfig(demo_grasp_offset=-0.01)
+    with pytest.raises(ValueError, match="demo_grasp_labels"):
+        TaskConfig(demo_grasp_labels="centre")
     assert TaskConfig().demo_grasp_offset == 0.0
+
+
+def test_centred_grasp_labels_are_dart_for_the_grasp_and_agree_once_the_cup_is_held():
+    """grasp_offset with grasp_labels='centred': the env is stepped by the off-axis expert, the file's
+    labels are the on-axis expert's actions in the same states (its executed_actions keep what ran).
+    They differ on the approach (towards the axis vs the offset point) and agree (to rounding) while the cup
+    is carried, where both experts aim the cup; 'executed' keeps no executed_actions."""
+    from envs import assets
+
+    env = envs.make("cup_place")
+    eps, stats = demos.generate(env, 4, batch=32, seed=7, chunk=40, max_batches=1, progress=False,
+                                grasp_offset=0.015, grasp_labels="centred")
+    assert stats["success_rate"] > 0.9
+    sl = env.obs_slices()
+    approach_diff = []
+    for ep in eps:
+        label, executed = ep["actions"], ep["executed_actions"]
+        assert executed is not None and executed.shape == label.shape
+        lifted = ep["obs"]["cup_pos"][:, 2] > assets.CUP_HALF_HEIGHT + 0.02
+        np.testing.assert_allclose(executed[lifted], label[lifted], atol=1e-5)  # same program up to fusion rounding
+        first = int(np.flatnonzero(lifted)[0])
+        approach_diff.append(np.abs(executed[:first, :3] - label[:first, :3]).max())
+    assert max(approach_diff) > 0.05, approach_diff
+    eps_x, _ = demos.generate(env, 1, batch=32, seed=7, chunk=40, max_batches=1, progress=False,
+                              grasp_offset=0.015, grasp_labels="executed")
+    assert eps_x[0]["executed_actions"] is None
+    with pytest.raises(ValueError, match="grasp_labels"):
+        demos.generate(env, 1, grasp_offset=0.01, grasp_labels="centre")
