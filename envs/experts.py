@@ -253,7 +253,8 @@ def make_expert(env: Env, grasp_offset: float = 0.0):
     grasp_offset (m, default 0): each episode grasps the cup off its axis along x (across the fingers'
     closing direction) by a uniform draw in +- grasp_offset, fixed by info["rng"], and carries it to the
     goal aimed by the cup, not the TCP. A learned policy's grasp lands off-centre like this; clean
-    demonstrations (offset std 0.4 mm) never show how the placement compensates for it.
+    demonstrations (offset std 0.4 mm) never show how the placement compensates for it. Demonstrations
+    made this way did not train a better policy on the CPU (README, Task results; `envs.demos.generate`).
     """
     if env.name not in _EXPERTS:
         raise ValueError(f"no scripted expert for env {env.name!r}; available: {', '.join(_EXPERTS)}")

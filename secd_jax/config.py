@@ -56,7 +56,8 @@ class TaskConfig:
     demo_grasp_offset: the generated demonstrations grasp each cup off its axis by a uniform draw in
     +- this (m, across the fingers) and place it compensating (`secd demos --grasp-offset`,
     `envs.experts.make_expert`). A learned policy's grasp lands off-centre and the placement must
-    correct for where the cup sits in the fingers; on-axis demonstrations never show that.
+    correct for where the cup sits in the fingers; on-axis demonstrations never show that. Measured on
+    the CPU at 1.5 cm it did not pay with either labelling (README, Task results), so it stays 0.
     demo_grasp_labels: 'centred' labels those demonstrations with the on-axis expert's actions (DART for
     the grasp: `envs.demos.perturbed_expert`), 'executed' with the off-axis expert's own.
 

@@ -934,7 +934,7 @@ def _set_down(episodes: Sequence[Mapping[str, Any]], radius: float) -> dict[str,
     success / tipped): the cups set down outside the success radius and what became of them.
     compensation [2]: per axis, the least-squares slope of the TCP's error (TCP - goal) on the grasp
     offset; -1 means the placement moves the TCP to put the CUP on the goal, 0 that it aims the TCP and
-    ignores where the cup sits (None below 5 set-downs or without spread in the offset).
+    ignores where the cup sits (None below 5 set-downs or below 1 mm of spread in the offset).
     """
     sd = [ep for ep in episodes if ep["first_release_step"] is not None and ep["first_release_height"] <= LIFT_HEIGHT]
     if not sd:
@@ -953,8 +953,8 @@ def _set_down(episodes: Sequence[Mapping[str, Any]], radius: float) -> dict[str,
     if len(sd) >= 5:
         comp = []
         for j in range(2):
-            spread = off[:, j].std()
-            comp.append(None if spread < 1e-4 else float(np.polyfit(off[:, j], err[:, j], 1)[0]))
+            spread = off[:, j].std()  # below 1 mm (y: the fingers centre the cup) the slope is noise
+            comp.append(None if spread < 1e-3 else float(np.polyfit(off[:, j], err[:, j], 1)[0]))
     return {"set_downs": len(sd), "cup_distance": q(cup), "tcp_distance": q(tcp),
             "grasp_offset": q(np.linalg.norm(off, axis=-1)), "grasp_offset_mean": off.mean(0).tolist(),
             "grasp_offset_std": off.std(0).tolist(), "beyond_radius": int(beyond.sum()),
