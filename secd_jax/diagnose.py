@@ -827,8 +827,8 @@ def failure_phases(env, rollout_result: Mapping[str, Any]) -> dict[str, Any]:
     (`classified` False). Also returned: the final distance statistics over all and failed episodes,
     and per episode when the cup first tipped (`tip_step`, the first step with R_zz <= 0.95, and
     whether it was held then) and where it was first let go (`first_release_step`,
-    `first_release_distance` from the coaster in xy, `first_release_height`, and the TCP's
-    `first_release_tcp_distance` / `first_release_tcp_error`, with `grasp_offset`, the cup's xy offset
+    `first_release_distance` from the coaster in xy, `first_release_height`, the TCP's xy
+    `first_release_tcp_error` from it, and `grasp_offset`, the cup's xy offset
     from the TCP on the last held step); `set_down` (`_set_down`) sums those first set-downs. `tipped_how` sums the
     tipped episodes: those first set down (released at z <= rest + LIFT_HEIGHT before the tip) with
     the statistics of that set-down's distance, those tipped while held, and the others.
@@ -897,7 +897,6 @@ def failure_phases(env, rollout_result: Mapping[str, Any]) -> dict[str, Any]:
                          "first_release_step": t_first,
                          "first_release_distance": None if t_first is None else float(np.linalg.norm(pos[e, t_first, :2] - goal[e])),
                          "first_release_height": None if t_first is None else float(z[t_first] - rest),
-                         "first_release_tcp_distance": None if t_first is None else float(np.linalg.norm(qpos[e, t_first, :2] - goal[e])),
                          # where the cup sat in the fingers on the last held step: cup xy - TCP xy
                          "grasp_offset": None if t_first is None else (pos[e, t_first - 1, :2] - qpos[e, t_first - 1, :2]).tolist(),
                          "first_release_tcp_error": None if t_first is None else (qpos[e, t_first, :2] - goal[e]).tolist(),
@@ -940,9 +939,9 @@ def _set_down(episodes: Sequence[Mapping[str, Any]], radius: float) -> dict[str,
     if not sd:
         return None
     cup = np.array([ep["first_release_distance"] for ep in sd])
-    tcp = np.array([ep["first_release_tcp_distance"] for ep in sd])
     off = np.array([ep["grasp_offset"] for ep in sd])
     err = np.array([ep["first_release_tcp_error"] for ep in sd])
+    tcp = np.linalg.norm(err, axis=-1)
     beyond = cup >= radius
     phases = np.array([ep["phase"] for ep in sd])
 
