@@ -16,6 +16,9 @@ Each diagnostic is a function that returns a JSON-serialisable dict:
                                             recorded obs vs the env's obs of the recorded state; the
                                             normaliser round trip
     failure_phases(env, rollout)            where each failed Cup Place episode went wrong
+    expert_agreement(env, rollout)          the policy's actions against the scripted expert's labels in
+                                            the states the policy visits, per phase (approach, grasp,
+                                            carry, release)
     learning_curves(run_dirs, png)          success vs step per run and seed, Wilson band shaded
     contact_sheets(env, rollout, dir)       PNG contact sheets of the first failing episodes
 
@@ -962,6 +965,82 @@ def _set_down(episodes: Sequence[Mapping[str, Any]], radius: float) -> dict[str,
             "compensation": comp}
 
 
+# Phases of a step in `expert_agreement`: (TCP holds the cup before the step, the expert's label closes).
+AGREEMENT_PHASES = {"approach": (False, False), "grasp": (False, True), "carry": (True, True), "release": (True, False)}
+
+
+def expert_labeler(env):
+    """label_fn(state) -> the scripted expert's action [Da] at noise 0 (its mid-value episode parameters,
+    no step noise) for `evaluate.make_rollout(..., label_fn=...)`; None for an env without an expert."""
+    import jax
+
+    from envs import experts
+
+    try:
+        expert = experts.make_expert(env)
+    except ValueError:
+        return None
+    key = jax.random.PRNGKey(0)  # noise 0: the key draws nothing that is used
+    return lambda state: expert(state, key, noise=0.0)
+
+
+def expert_agreement(env, rollout_result: Mapping[str, Any]) -> dict[str, Any]:
+    """Where the policy departs from the scripted expert in the states the POLICY visits (DAgger's view):
+    per phase, the policy's executed env action against the expert's label in the same state.
+
+    rollout_result: from `make_rollout(..., record_qpos=True, label_fn=expert_labeler(env))`: actions /
+    labels [E, T, Da] (env actions: dpos [3] in units of env.config.action_scale, rot6d [6], gripper
+    closure [1]), states [E, T, S], length [E], success [E]. A step's phase comes from the state before
+    it (the reset state's stand-in at t = 0 is the first recorded row) and the expert's gripper label:
+    approach (no cup held, expert keeps the fingers open), grasp (none held, expert closes), carry
+    (held, expert keeps them closed), release (held, expert opens). Per phase and for all / failed
+    episodes: steps, the set-point disagreement (policy - expert) in cm: |xy| median / p90, its mean
+    per axis (a bias) and |z| median, and the fraction of steps whose gripper commands disagree (at 0.5),
+    split into the policy closing where the expert opens and the other way round.
+    The expert at noise 0 uses its episode parameters' mid values (hover, carry and grasp heights), so
+    z and the approach carry that difference too; the xy targets of grasp and carry are the cup's axis
+    and the goal whatever those parameters are.
+    """
+    import jax
+
+    from envs import gripper
+
+    res = {k: np.asarray(v) for k, v in rollout_result.items()}
+    for name in ("actions", "labels", "states"):
+        if name not in res:
+            raise ValueError(f"expert_agreement needs a rollout made with record_qpos=True and label_fn (no {name!r})")
+    act, lab = res["actions"].astype(np.float64), res["labels"].astype(np.float64)
+    n, t_max = act.shape[:2]
+    length = np.minimum(res["length"].astype(int), t_max)
+    live = np.arange(t_max)[None, :] < length[:, None]
+    qpos, _, _ = _split_state(res["states"].astype(np.float32), _layout(env))
+    held_after = np.asarray(jax.device_get(jax.jit(jax.vmap(jax.vmap(
+        lambda q: ~gripper.cup_released(q, q[gripper.N_ROBOT_Q:gripper.N_ROBOT_Q + 3]))))(qpos)))
+    held = np.concatenate([held_after[:, :1], held_after[:, :-1]], axis=1)  # the state each action was chosen in
+    closes = lab[..., 9] > 0.5
+    scale_cm = float(env.config.action_scale) * 100.0
+    d = (act[..., :3] - lab[..., :3]) * scale_cm  # set-point disagreement, cm
+    policy_closes = act[..., 9] > 0.5
+    success = res["success"].astype(bool)
+
+    def summary(mask):
+        if not mask.any():
+            return None
+        dxy, dz = np.linalg.norm(d[..., :2][mask], axis=-1), np.abs(d[..., 2][mask])
+        return {"steps": int(mask.sum()), "xy_cm": {"median": float(np.median(dxy)), "p90": float(np.percentile(dxy, 90))},
+                "xy_bias_cm": d[..., :2][mask].mean(0).tolist(), "z_cm_median": float(np.median(dz)),
+                "gripper_disagreement": float((policy_closes != closes)[mask].mean()),
+                "policy_closes_expert_opens": float((policy_closes & ~closes)[mask].mean()),
+                "policy_opens_expert_closes": float((~policy_closes & closes)[mask].mean())}
+
+    out = {}
+    for name, (h, c) in AGREEMENT_PHASES.items():
+        mask = live & (held == h) & (closes == c)
+        out[name] = {"all": summary(mask), "failed": summary(mask & ~success[:, None])}
+    return _py({"env": env.name, "episodes": int(n), "failed_episodes": int((~success).sum()),
+                "action_scale_m": float(env.config.action_scale), "phases": out})
+
+
 # -------------------------------------------------------------------------------- learning curves
 def _eval_rows(path: pathlib.Path) -> list[dict]:
     rows = {}
@@ -1133,6 +1212,15 @@ def _summary_lines(report: Mapping[str, Any]) -> list[str]:
                          "(-1 = compensates)")
     else:
         lines.append(f"failure phases: {fp['counts']} ({fp['note']})")
+    ea = report.get("expert_agreement", {})
+    if "phases" in ea:
+        parts = []
+        for name, entry in ea["phases"].items():
+            a = entry["all"]
+            if a:
+                parts.append(f"{name} {a['xy_cm']['median']:.2f} cm (bias x {a['xy_bias_cm'][0]:+.2f}, y "
+                             f"{a['xy_bias_cm'][1]:+.2f}), gripper {a['gripper_disagreement']:.0%}")
+        lines.append("policy - expert set-point in the policy's states (median |xy|): " + "; ".join(parts))
     cs = report["contact_sheets"]
     lines.append(f"contact sheets: {len(cs['sheets'])} written" + (f"; skipped: {cs['error']}" if "error" in cs else "")
                  + (f" ({cs['note']})" if "note" in cs else ""))
@@ -1225,9 +1313,13 @@ def main(argv: list[str] | None = None) -> int:
     host = evaluate.host_simulated(env)  # RoboMimic: robosuite in the runner's workers, no MJX state rows
     ecfg = dataclasses.replace(cfg.eval, num_episodes=a.episodes)
     keys = evaluate.episode_keys(ecfg)
-    res = jax.device_get(evaluate.make_rollout(env, prep.planner, ecfg, record_qpos=not host)(params, keys))
+    labeler = None if host else expert_labeler(env)  # the expert's labels ride along; the policy acts alone
+    res = jax.device_get(evaluate.make_rollout(env, prep.planner, ecfg, record_qpos=not host, label_fn=labeler)(params, keys))
     report["evaluation"] = _py(experiment.evaluation_summary(prep, res))
     report["failure_phases"] = failure_phases(env, res)
+    report["expert_agreement"] = (expert_agreement(env, res) if labeler is not None else
+                                  {"skipped": "labels need an MJX rollout and a scripted expert; "
+                                   + ("this env is simulated on the host" if host else f"{env.name} has none")})
     rerun = None
     if host:
         def rerun(episodes):  # the failing episodes again, with the workers rendering (same keys)

@@ -134,7 +134,7 @@ def host_simulated(env) -> bool:
 
 def make_rollout(
     env, planner: Planner, cfg: EvalConfig, *, record_qpos: bool = False, info_keys: tuple[str, ...] = EPISODE_INFO_KEYS,
-    record_frames: tuple[int, int, str] | None = None,
+    record_frames: tuple[int, int, str] | None = None, label_fn: Callable | None = None,
 ) -> Callable:
     """rollout(params, keys [E, 2]) -> per-episode results (jitted, vmapped over episodes).
 
@@ -143,6 +143,10 @@ def make_rollout(
     (planners with a clock only), and the env's final `info` entries named in info_keys that it has
     (conveyor: active / delivered / failed [E, N], is_pair [E]); with record_qpos, states [E, T, S]
     (qpos, qvel, mocap_pos after each step: what `envs.render.render_states` replays).
+    label_fn(state) -> env action [Da] (MJX rollouts only; e.g. the scripted expert at noise 0): adds
+    actions [E, T, Da], the env actions the policy executed, and labels [E, T, Da], label_fn's action in
+    the same state before each step, so a diagnostic can say where a policy departs from the expert in
+    the states the POLICY visits (`secd_jax.diagnose.expert_agreement`).
     The returned function's `.delay` is `latency.resolve`'s record: the inference delay in control steps
     it runs with and, when eval.latency_ms / eval.latency_model set it, the latency it came from (a
     latency model reads the planner's `method` and `nfe`, which `policy_planner` sets).
@@ -155,6 +159,8 @@ def make_rollout(
     states (record_qpos) that `envs.render.render_states` replays afterwards, and refuses record_frames.
     """
     if host_simulated(env):
+        if label_fn is not None:
+            raise ValueError(f"{getattr(env, 'name', env)} is simulated on the host: label_fn needs an MJX rollout")
         kwargs = {} if record_frames is None else {"record_frames": tuple(record_frames)}
         return env.make_rollout(planner, cfg, record_qpos=record_qpos, info_keys=info_keys, **kwargs)
     if record_frames is not None:
@@ -197,6 +203,7 @@ def make_rollout(
                 if to_env_action is not None:
                     action = to_env_action(state, action)
                 active = ~state.done & (steps < length)
+                label = None if label_fn is None else (action, label_fn(state))  # before the step, same state
                 nxt = env.step(state, action)
                 state = select_state(active, nxt, state)  # Warp's batch-shared buffers stay shared
                 hist = jnp.where(active, jnp.concatenate([hist[1:], nxt.obs[None]], 0), hist)
@@ -205,19 +212,23 @@ def make_rollout(
                 out = None
                 if record_qpos:  # the renderer's state layout: qpos, qvel, mocap_pos
                     out = jnp.concatenate([state.data.qpos, state.data.qvel, env.mocap_pos(state).reshape(-1)])
-                return (state, hist, steps + active.astype(jnp.int32), lo, hi), out
+                return (state, hist, steps + active.astype(jnp.int32), lo, hi), (out, label)
 
-            (state, hist, steps, lo, hi), qpos = jax.lax.scan(step_body, (state, hist, steps, lo, hi), actions)
-            return (state, hist, steps, calls + live.astype(jnp.int32), lo, hi), (phi, qpos)
+            (state, hist, steps, lo, hi), (qpos, label) = jax.lax.scan(step_body, (state, hist, steps, lo, hi), actions)
+            return (state, hist, steps, calls + live.astype(jnp.int32), lo, hi), (phi, qpos, label)
 
         carry = (state, hist, steps, jnp.zeros((), jnp.int32), state.obs, state.obs)
-        (state, _, steps, calls, lo, hi), (phi, qpos) = jax.lax.scan(chunk_body, carry, jax.random.split(k_run, n_chunks))
+        (state, _, steps, calls, lo, hi), (phi, qpos, label) = jax.lax.scan(chunk_body, carry,
+                                                                            jax.random.split(k_run, n_chunks))
         out = {"success": state.info["success"], "length": steps, "policy_calls": calls, "obs_min": lo, "obs_max": hi}
         if phi is not None:
             out["phi"] = phi
         out.update({k: state.info[k] for k in info_keys if k in state.info})
         if record_qpos:
             out["states"] = qpos.reshape((n_chunks * n_exec,) + qpos.shape[2:])[:length]
+        if label is not None:  # [n_chunks, n_exec, Da] -> [T, Da]; rows after the episode ended are not steps
+            for name, value in zip(("actions", "labels"), label):
+                out[name] = value.reshape((n_chunks * n_exec,) + value.shape[2:])[:length]
         return out
 
     return _with_delay(jax.jit(jax.vmap(episode, in_axes=(None, 0))), resolved)

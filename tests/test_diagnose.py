@@ -612,3 +612,59 @@ def test_set_down_splits_the_cup_error_into_the_tcp_error_and_the_grasp_offset()
             assert sd["beyond_radius"] == 1  # the 2.1 cm one
         ep0 = out["per_episode"][0]
         np.testing.assert_allclose(ep0["grasp_offset"], [offsets[0], 0.0], atol=1e-6)
+
+
+def test_expert_agreement_sorts_steps_into_phases_and_measures_the_set_point_disagreement():
+    """Hand-built steps: two approach steps (policy 1 cm off in +x, then the expert's action), a grasp
+    step (the expert closes, the policy does not), two carry steps (policy 2 cm off in -y) and a release;
+    the row after the episode's length must be ignored. The phase of step t is read from row t - 1."""
+    env = envs.make("cup_place")
+    scale = env.config.action_scale
+    cup = np.array([-0.08, 0.0, REST])
+    free, held = _row(cup + [0, 0, 0.1], OPEN, cup), _row(cup, CLOSED, cup)
+    states = np.stack([free, free, held, held, held, held, held])[None]  # the state after each step
+    lab = np.zeros((1, 7, 10))
+    lab[0, 2:5, 9] = 1.0  # the expert closes from step 2 (grasp, then carry at steps 3 and 4), opens at 5
+    act = lab.copy()
+    act[0, 0, 0] += 0.01 / scale  # approach: +1 cm in x
+    act[0, 2, 9] = 0.0  # grasp: the policy keeps the fingers open
+    act[0, 3:5, 1] -= 0.02 / scale  # carry: -2 cm in y
+    act[0, 6, :3] += 1.0  # beyond the length: ignored
+    res = {"actions": act, "labels": lab, "states": states, "length": np.array([6]), "success": np.array([False])}
+    out = diagnose.expert_agreement(env, res)
+    json.dumps(out)
+    ph = out["phases"]
+    assert [ph[k]["all"]["steps"] for k in ("approach", "grasp", "carry", "release")] == [2, 1, 2, 1]
+    assert ph["approach"]["all"]["xy_bias_cm"] == pytest.approx([0.5, 0.0], abs=1e-6)
+    assert ph["approach"]["all"]["xy_cm"]["median"] == pytest.approx(0.5, abs=1e-6)
+    assert ph["grasp"]["all"]["gripper_disagreement"] == 1.0 and ph["carry"]["all"]["gripper_disagreement"] == 0.0
+    assert ph["grasp"]["all"]["policy_opens_expert_closes"] == 1.0 and ph["grasp"]["all"]["policy_closes_expert_opens"] == 0.0
+    assert ph["carry"]["all"]["xy_bias_cm"] == pytest.approx([0.0, -2.0], abs=1e-6)
+    assert ph["carry"]["failed"] == ph["carry"]["all"]  # the one episode failed
+    assert ph["release"]["all"]["xy_cm"]["p90"] == pytest.approx(0.0, abs=1e-9)
+    with pytest.raises(ValueError, match="label_fn"):
+        diagnose.expert_agreement(env, {k: v for k, v in res.items() if k != "labels"})
+
+
+@pytest.mark.slow
+def test_expert_agreement_of_the_expert_itself_is_exact():
+    """The noise-0 expert as the policy agrees with its own labels at every step of every phase; at noise 1
+    it does not (its step noise and episode parameters move the set-point)."""
+    from envs import experts
+    from secd_jax import evaluate
+
+    env = envs.make("cup_place")
+    expert = experts.make_expert(env)
+    cfg = EvalConfig(num_episodes=4)
+    keys = evaluate.episode_keys(cfg)
+    out = {}
+    for noise in (0.0, 1.0):
+        planner = evaluate.expert_planner(lambda state, key, n=noise: expert(state, key, n))
+        res = jax.device_get(evaluate.make_rollout(env, planner, cfg, record_qpos=True,
+                                                   label_fn=diagnose.expert_labeler(env))(None, keys))
+        assert res["success"].all()
+        out[noise] = diagnose.expert_agreement(env, res)["phases"]
+    for name in diagnose.AGREEMENT_PHASES:
+        assert out[0.0][name]["all"]["steps"] > 0, name
+        assert out[0.0][name]["all"]["xy_cm"]["p90"] == 0.0 and out[0.0][name]["all"]["gripper_disagreement"] == 0.0
+    assert out[1.0]["approach"]["all"]["xy_cm"]["median"] > 0.05

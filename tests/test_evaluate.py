@@ -186,6 +186,32 @@ def test_expert_planner_is_stepped_every_control_step_for_any_n_execute(n_execut
     assert res["length"].tolist() == [40] * 4
 
 
+def test_label_fn_records_the_executed_actions_and_labels_of_the_state_before_each_step():
+    """label_fn sees the state an action is chosen in (not the next one), the labels ride along without
+    changing the trajectory, and the rows stop at the episode's length."""
+    env = CounterEnv(goal=3.0)  # x0 in [0, 1) + 0.25 per step: success after 9-12 steps
+    cfg = evaluate.EvalConfig(num_episodes=3)
+    keys = evaluate.episode_keys(cfg)
+    plain = jax.device_get(evaluate.make_rollout(env, _chunk_planner(0.25), cfg)(None, keys))
+    res = jax.device_get(evaluate.make_rollout(env, _chunk_planner(0.25), cfg, label_fn=lambda s: s.obs[:1] * 10.0)(None, keys))
+    np.testing.assert_array_equal(res["length"], plain["length"])
+    T = res["actions"].shape[1]
+    assert res["labels"].shape == (3, T, 1) and T == env.config.episode_length  # rows past an end: not steps
+    x0 = jax.device_get(jax.vmap(lambda k: env.reset(jax.random.split(k)[0]).obs[0])(keys))
+    for e, n in enumerate(res["length"]):
+        np.testing.assert_allclose(res["actions"][e, :n, 0], 0.25)
+        np.testing.assert_allclose(res["labels"][e, :n, 0], 10.0 * (x0[e] + 0.25 * np.arange(n)), rtol=1e-5)
+
+
+def test_label_fn_is_refused_for_a_host_simulated_env():
+    class HostEnv(CounterEnv):
+        def make_rollout(self, planner, cfg, **kwargs):
+            raise AssertionError("must not be reached")
+
+    with pytest.raises(ValueError, match="label_fn needs an MJX rollout"):
+        evaluate.make_rollout(HostEnv(), _chunk_planner(0.25), evaluate.EvalConfig(), label_fn=lambda s: s.obs[:1])
+
+
 def test_rollout_records_the_range_of_observations_and_the_report_flags_excursions():
     env = CounterEnv(goal=1e9)
     cfg = evaluate.EvalConfig(num_episodes=2)
