@@ -542,9 +542,12 @@ def test_main_end_to_end_on_a_hand_made_checkpoint(cup_demos, tmp_path, capsys):
     assert report["evaluation"]["episodes"] == 2
     assert sum(report["failure_phases"]["counts"].values()) == 2
     assert report["expert_parity"]["evaluator"]["episodes"] == 4
+    assert report["expert_agreement"]["episodes"] == 2
+    assert sum(p["all"]["steps"] for p in report["expert_agreement"]["phases"].values() if p["all"]) > 0
     assert report["learning_curves"]["png"]
     printed = capsys.readouterr().out
     assert "no demonstrations file available" in printed and "expert parity" in printed
+    assert "policy - expert set-point" in printed
 
     # with --demos: every diagnostic runs; the default output folder is next to the checkpoint
     assert diagnose.main(["--checkpoint", str(ckpt), "--demos", str(path), *common]) == 0
