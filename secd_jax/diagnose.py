@@ -1017,10 +1017,9 @@ def expert_agreement(env, rollout_result: Mapping[str, Any]) -> dict[str, Any]:
     held_after = np.asarray(jax.device_get(jax.jit(jax.vmap(jax.vmap(
         lambda q: ~gripper.cup_released(q, q[gripper.N_ROBOT_Q:gripper.N_ROBOT_Q + 3]))))(qpos)))
     held = np.concatenate([held_after[:, :1], held_after[:, :-1]], axis=1)  # the state each action was chosen in
-    closes = lab[..., 9] > 0.5
-    scale_cm = float(env.config.action_scale) * 100.0
-    d = (act[..., :3] - lab[..., :3]) * scale_cm  # set-point disagreement, cm
-    policy_closes = act[..., 9] > 0.5
+    (p0, p1), g = ACTION_GROUPS["dpos"], ACTION_GROUPS["gripper"][0]
+    closes, policy_closes = lab[..., g] > 0.5, act[..., g] > 0.5
+    d = (act[..., p0:p1] - lab[..., p0:p1]) * float(env.config.action_scale) * 100.0  # set-point disagreement, cm
     success = res["success"].astype(bool)
 
     def summary(mask):
