@@ -2,6 +2,7 @@
 
     secd-demos --task conveyor_cup --episodes 200 --out data/conveyor.hdf5 [--batch 256] [--seed 0]
                [--noise 0.3] [--perturb 0.05] [--grasp-offset 0.015] [--set belt_speed=0.2 --set pair_prob=1.0]
+               [--no-states]
 
 Generation runs the compiled `jit(vmap(scan(expert -> step)))` of `envs.rollout_fn` over chunks of
 `chunk` control steps (the progress bar advances per chunk), keeps the successful episodes, trims each
@@ -14,7 +15,10 @@ one after its first success step, and writes them in the RoboMimic layout:
       actions   [T, 10]     the action taken at step t (with --perturb: the expert's label at step t)
       executed_actions [T, 10]  only with --perturb > 0 or a centred-label --grasp-offset: the action the env was stepped with
       states    [T, S]      simulator state before step t: concat(qpos, qvel, mocap_pos) (layout in
-                            env_args["state_layout"]; RoboMimic stores MuJoCo's flat state here)
+                            env_args["state_layout"]; RoboMimic stores MuJoCo's flat state here).
+                            Left out with --no-states: about half the file. Training reads only obs
+                            and actions; rendering and `secd diagnose`'s replay and data-consistency
+                            checks need the states and say so when they are missing
       rewards   [T]         reward after step t (1.0 once the task is solved)
       dones     [T]         done after step t (1 at the last step of a trimmed successful episode)
 
@@ -61,8 +65,8 @@ def env_args(env) -> dict:
 
 
 def write_demos(path: str, episodes: list[dict], meta: dict) -> None:
-    """Write episodes atomically. episodes[i]: obs {key: [T, size]}, actions [T, Da], states [T, S],
-    rewards [T], dones [T], and optionally model_file (the episode's MJCF, a demo attribute as in
+    """Write episodes atomically. episodes[i]: obs {key: [T, size]}, actions [T, Da], states [T, S]
+    (None or absent: not written, as `--no-states`), rewards [T], dones [T], and optionally model_file (the episode's MJCF, a demo attribute as in
     RoboMimic's files: the RoboMimic tasks draw object sizes per episode)."""
     path = os.fspath(path)
     tmp = os.fspath(_io.temp_path(path))
@@ -84,7 +88,8 @@ def write_demos(path: str, episodes: list[dict], meta: dict) -> None:
                 d.create_dataset("actions", data=np.asarray(ep["actions"], np.float32))
                 if ep.get(EXECUTED_ACTIONS) is not None:
                     d.create_dataset(EXECUTED_ACTIONS, data=np.asarray(ep[EXECUTED_ACTIONS], np.float32))
-                d.create_dataset("states", data=np.asarray(ep["states"], np.float64))
+                if ep.get("states") is not None:
+                    d.create_dataset("states", data=np.asarray(ep["states"], np.float64))
                 d.create_dataset("rewards", data=np.asarray(ep["rewards"], np.float32))
                 d.create_dataset("dones", data=np.asarray(ep["dones"], np.int64))
                 total += T
@@ -296,6 +301,9 @@ def main(argv: list[str] | None = None) -> int:
                         "grasp; the file keeps executed_actions) or the off-axis expert's own (executed)")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="env config override")
     p.add_argument("--workers", type=int, default=None, help="robomimic tasks: worker processes (default: every core)")
+    p.add_argument("--no-states", action="store_true",
+                   help="leave out the simulator states (about half the file): training reads only obs and "
+                        "actions; rendering and secd diagnose's replay and consistency checks need them")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
     a = p.parse_args(argv)
@@ -310,11 +318,16 @@ def main(argv: list[str] | None = None) -> int:
                           progress=not a.no_progress, post_success_steps=a.post_success, perturb=a.perturb,
                           grasp_offset=a.grasp_offset, grasp_labels=a.grasp_labels)
     meta = dict(env_args(env), generator={"seed": a.seed, "noise": a.noise, "post_success_steps": a.post_success,
-                                          "perturb": a.perturb, "grasp_offset": a.grasp_offset,
+                                          "states": not a.no_states, "perturb": a.perturb, "grasp_offset": a.grasp_offset,
                                           "grasp_labels": a.grasp_labels if a.grasp_offset else None, **stats})
-    write_demos(a.out, eps, meta)
+    write_demos(a.out, _without_states(eps) if a.no_states else eps, meta)
     print(json.dumps({"out": a.out, "episodes": len(eps), **stats}))
     return 0 if len(eps) == a.episodes else 1
+
+
+def _without_states(episodes: list[dict]) -> list[dict]:
+    """`--no-states`: the episodes with their simulator states dropped (write_demos then writes none)."""
+    return [{**ep, "states": None} for ep in episodes]
 
 
 ROBOMIMIC_TASKS = ("robomimic/lift", "robomimic/can", "robomimic/square", "robomimic/transport")
@@ -332,8 +345,8 @@ def _robomimic_main(a, parser) -> int:
     eps, stats, env_args = robomimic_demos.generate(a.task, a.episodes, seed=a.seed, workers=a.workers,
                                                     post_success_steps=a.post_success, progress=not a.no_progress)
     meta = dict(env_args, generator={"seed": a.seed, "post_success_steps": a.post_success, "expert": "scripted waypoints",
-                                     **stats})
-    write_demos(a.out, eps, meta)
+                                     "states": not a.no_states, **stats})
+    write_demos(a.out, _without_states(eps) if a.no_states else eps, meta)
     print(json.dumps({"out": a.out, "episodes": len(eps), **stats}))
     return 0 if len(eps) == a.episodes else 1
 

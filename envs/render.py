@@ -144,8 +144,12 @@ def render_demo(path: str, episode: int, **kw) -> tuple[np.ndarray, float]:
     if not 0 <= episode < len(f["demos"]):
         raise ValueError(f"episode must lie in [0, {len(f['demos']) - 1}]; got {episode}")
     meta = f["env_args"]
+    states = f["demos"][episode]["states"]
+    if states is None:
+        raise ValueError(f"{path}: demo {episode} records no simulator states (written with `secd demos --no-states`?); "
+                         "rendering replays the states, so regenerate the file without --no-states")
     env = env_from_args(meta)
-    frames = render_states(env.mj_model, f["demos"][episode]["states"], meta["state_layout"], **kw)
+    frames = render_states(env.mj_model, states, meta["state_layout"], **kw)
     return frames, float(meta.get("control_hz", 20.0))
 
 

@@ -326,6 +326,11 @@ def _env_meta(env, meta: Mapping[str, Any]) -> list[str]:
 
 
 # ------------------------------------------------------------------------------------- demo replay
+def _no_states(demos_path, what: str) -> str:
+    return (f"{demos_path} records no simulator states (written with `secd demos --no-states`?), so its demos "
+            f"cannot be {what}")
+
+
 def replay_demos(env, demos_path, *, episodes: int = 8, tol: float = 1e-3, workers: int | None = None) -> dict[str, Any]:
     """Replay the recorded actions of the first `episodes` demos open loop from each demo's first state.
 
@@ -356,7 +361,7 @@ def replay_demos(env, demos_path, *, episodes: int = 8, tol: float = 1e-3, worke
     if not eps:
         raise ValueError(f"{demos_path} holds no demos")
     if any(e["states"] is None for e in eps):
-        raise ValueError(f"{demos_path}: demos without 'states' cannot be replayed")
+        return {"skipped": _no_states(demos_path, "replayed")}
     lengths = np.array([len(e["actions"]) for e in eps])
     t_max = int(lengths.max())
     slices = env.obs_slices()
@@ -591,6 +596,8 @@ def data_consistency(env, demos_path, obs_keys: Sequence[str], *, dataset_obs_ke
     ds_keys = tuple(obs_keys if dataset_obs_keys is None else dataset_obs_keys)
     f = read_robomimic_hdf5(str(demos_path), extras=_EXTRAS_STEPPED, optional=_OPTIONAL_STEPPED)
     meta, eps = f["env_args"], f["demos"][:episodes]
+    if any(e["states"] is None for e in eps):  # every check below compares with observations of the states
+        return {"skipped": _no_states(demos_path, "checked against the env's observation of them")}
     slices = env.obs_slices()
     mismatches: list[str] = []
     warnings: list[str] = []
@@ -1243,7 +1250,8 @@ def _summary_lines(report: Mapping[str, Any]) -> list[str]:
             lines.append(f"open-loop RMSE of the executed chunk (action units): train {tr:.4f}, "
                          + (f"val {va:.4f}" if va is not None else "no validation split"))
         rp = report["replay_demos"]
-        lines.append(f"demo replay: {rp['replay_successes']}/{rp['episodes']} replays succeed "
+        lines.append(f"demo replay: skipped ({rp['skipped']})" if "skipped" in rp else
+                     f"demo replay: {rp['replay_successes']}/{rp['episodes']} replays succeed "
                      f"({rp['recorded_successes']} recorded), max |obs error| {rp['max_abs_obs_error']:.2e}")
         pm = report.get("placement_margin", {})
         if pm.get("classified"):
@@ -1254,8 +1262,11 @@ def _summary_lines(report: Mapping[str, Any]) -> list[str]:
             lines.append(f"demo multimodality: chunk spread among {mm['neighbours']} neighbours {mm['spread']['p50']:.3f} "
                          f"(median, normalised units); {mm['split_fraction']:.1%} of neighbourhoods split in two")
         dc = report["data_consistency"]
-        lines.append("data consistency: ok" if dc["ok"] else f"data consistency: {len(dc['mismatches'])} MISMATCH(ES): "
-                     + "; ".join(dc["mismatches"][:3]))
+        if "skipped" in dc:
+            lines.append(f"data consistency: skipped ({dc['skipped']})")
+        else:
+            lines.append("data consistency: ok" if dc["ok"] else f"data consistency: {len(dc['mismatches'])} MISMATCH(ES): "
+                         + "; ".join(dc["mismatches"][:3]))
     lc = report["learning_curves"]
     n_eval = sum(r.get("evaluations", 0) for r in lc["runs"])
     lines.append(f"learning curves: {n_eval} evaluation(s)" + (f" -> {lc['png']}" if lc["png"] else " (nothing to plot)"))

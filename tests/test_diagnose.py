@@ -140,6 +140,35 @@ def test_failure_phases_needs_recorded_states():
         diagnose.failure_phases(envs.make("cup_place"), {"success": np.array([False]), "length": np.array([3])})
 
 
+def test_a_demo_file_without_states_trains_and_its_state_checks_are_skipped_with_the_reason(tmp_path):
+    """`secd demos --no-states` files (about half the size) hold no `states` datasets: the training
+    dataset loads from obs and actions alone, while replay and data consistency, which compare against
+    the states, are reported as skipped with the reason instead of failing on a None array (replay
+    raised, data consistency crashed in np.concatenate), and rendering names the flag."""
+    from envs import render
+    from secd_jax.data import load_dataset
+
+    env = envs.make("cup_place")
+    T = 6
+    eps = [{"obs": {k: np.full((T, n), 0.01 * i, np.float32) for k, n in env.obs_sizes.items()},
+            "actions": np.zeros((T, env.action_size), np.float32), "states": None,
+            "rewards": np.zeros(T, np.float32), "dones": np.eye(T)[-1]} for i in range(3)]
+    path = tmp_path / "no_states.hdf5"
+    demos.write_demos(str(path), eps, demos.env_args(env))
+    import h5py
+    with h5py.File(path, "r") as h:
+        assert "states" not in h["data/demo_0"] and "actions" in h["data/demo_0"]
+    store = load_dataset(str(path), obs_keys=env.obs_keys)
+    assert store.num_episodes == 3
+    rp = diagnose.replay_demos(env, path, episodes=2)
+    dc = diagnose.data_consistency(env, path, env.obs_keys, episodes=2)
+    for section in (rp, dc):
+        assert "no simulator states" in section["skipped"] and "--no-states" in section["skipped"]
+    assert set(diagnose.skipped_sections({"replay_demos": rp, "data_consistency": dc})) == {"replay_demos", "data_consistency"}
+    with pytest.raises(ValueError, match="no simulator states.*--no-states"):
+        render.render_demo(str(path), 0)
+
+
 # --------------------------------------------------------------------------------- learning curves
 def test_placement_margin_measures_the_demos_placements_against_the_radius(tmp_path):
     """Three hand-built demos whose cups come to rest 3, 6 and 12 mm from the goal (success on row 2)."""

@@ -240,6 +240,20 @@ def test_demos_cli_passes_perturb_and_records_it(stub_generation, tmp_path):
         demos.main(["--task", "robomimic/lift", "--out", str(tmp_path / "r.hdf5"), "--perturb", "0.05"])
 
 
+def test_demos_cli_no_states_drops_the_states_and_records_it(stub_generation, tmp_path, monkeypatch):
+    """--no-states writes the episodes without their simulator states and says so in the generator
+    metadata; by default the states are written. No physics: generate and the writer are stubbed."""
+    seen = stub_generation
+    ep = {"obs": {}, "actions": np.zeros((2, 10)), "states": np.zeros((2, 5)), "rewards": np.zeros(2), "dones": np.ones(2)}
+    monkeypatch.setattr(demos, "generate", lambda env, n, **kw: ([ep], {"attempts": 1, "successes": 1}))
+    monkeypatch.setattr(demos, "write_demos", lambda path, eps, meta: seen.update(meta=meta, eps=eps))
+    demos.main(["--task", "cup_place", "--out", str(tmp_path / "a.hdf5"), "--no-progress", "--episodes", "1"])
+    assert seen["meta"]["generator"]["states"] is True and seen["eps"][0]["states"] is ep["states"]
+    demos.main(["--task", "cup_place", "--out", str(tmp_path / "b.hdf5"), "--no-progress", "--episodes", "1", "--no-states"])
+    assert seen["meta"]["generator"]["states"] is False and seen["eps"][0]["states"] is None
+    assert ep["states"] is not None  # the generated episodes themselves are left alone
+
+
 def test_demos_cli_passes_grasp_offset_and_records_it(stub_generation, tmp_path):
     """--grasp-offset reaches generate and the file's generator metadata (0 by default); out-of-range
     values and robosuite tasks are refused. No physics: generate is stubbed."""
