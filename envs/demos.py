@@ -66,8 +66,9 @@ def env_args(env) -> dict:
 
 def write_demos(path: str, episodes: list[dict], meta: dict) -> None:
     """Write episodes atomically. episodes[i]: obs {key: [T, size]}, actions [T, Da], states [T, S]
-    (None or absent: not written, as `--no-states`), rewards [T], dones [T], and optionally model_file (the episode's MJCF, a demo attribute as in
-    RoboMimic's files: the RoboMimic tasks draw object sizes per episode)."""
+    (None or absent: not written, as with `--no-states`), rewards [T], dones [T], and optionally
+    model_file (the episode's MJCF, a demo attribute as in RoboMimic's files: the RoboMimic tasks draw
+    object sizes per episode)."""
     path = os.fspath(path)
     tmp = os.fspath(_io.temp_path(path))
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
