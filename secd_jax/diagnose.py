@@ -596,8 +596,9 @@ def data_consistency(env, demos_path, obs_keys: Sequence[str], *, dataset_obs_ke
     ds_keys = tuple(obs_keys if dataset_obs_keys is None else dataset_obs_keys)
     f = read_robomimic_hdf5(str(demos_path), extras=_EXTRAS_STEPPED, optional=_OPTIONAL_STEPPED)
     meta, eps = f["env_args"], f["demos"][:episodes]
-    if any(e["states"] is None for e in eps):  # every check below compares with observations of the states
-        return {"skipped": _no_states(demos_path, "checked against the env's observation of them")}
+    # a file without states (`secd demos --no-states`) gets the checks that need none: orders, sizes, env
+    # config, the dataset and the normalisers; the obs-of-a-state comparisons are named as not run
+    has_states = all(e["states"] is not None for e in eps)
     slices = env.obs_slices()
     mismatches: list[str] = []
     warnings: list[str] = []
@@ -620,16 +621,20 @@ def data_consistency(env, demos_path, obs_keys: Sequence[str], *, dataset_obs_ke
 
     # recorded obs vs the env's observation of the recorded states (no physics: obs are functions of state)
     present = [k for k in env.obs_keys if all(k in e["obs"] for e in eps)]
-    rows = np.concatenate([np.asarray(e["states"]) for e in eps])  # every checked frame: one call, one compile
     setpoint_report = None
-    if host:
-        fields, flat = _host_state_obs(env, demos_path, f["names"][:len(eps)], eps, workers, warnings)
-    else:
-        fields, flat, setpoint_report = _mjx_state_obs(env, eps, rows, present, mismatches, warnings, tol)
     state_tol = max(tol, HOST_STATE_OBS_TOL) if host else tol  # the bound of every obs-of-a-state comparison
     field_err: dict[str, Any] = {k: None for k in env.obs_keys}
     flat_err: dict[str, Any] = {k: None for k in env.obs_keys}
-    for k in present:
+    if has_states:
+        rows = np.concatenate([np.asarray(e["states"]) for e in eps])  # every checked frame: one call, one compile
+        if host:
+            fields, flat = _host_state_obs(env, demos_path, f["names"][:len(eps)], eps, workers, warnings)
+        else:
+            fields, flat, setpoint_report = _mjx_state_obs(env, eps, rows, present, mismatches, warnings, tol)
+    else:
+        warnings.append(_no_states(demos_path, "checked against the env's observation of them") + ": the field, "
+                        "set-point and dataset-column checks were not run")
+    for k in (present if has_states else []):
         recd = np.concatenate([np.asarray(e["obs"][k], np.float64) for e in eps])
         mine = np.asarray(fields[k], np.float64).reshape(len(rows), -1)
         if mine.shape != recd.shape or flat[:, slices[k]].shape != recd.shape:
@@ -650,7 +655,7 @@ def data_consistency(env, demos_path, obs_keys: Sequence[str], *, dataset_obs_ke
     except ValueError as exc:  # e.g. a field the policy sees is not in the file
         mismatches.append(f"the dataset cannot be built with obs_keys {list(ds_keys)}: {exc}")
         return _py({"demos": str(demos_path), "episodes_checked": len(eps), "tol": tol, "state_obs_tol": state_tol,
-                    "ok": False,
+                    "ok": False, "state_checks": has_states,
                     "mismatches": mismatches, "warnings": warnings, "orders": {"file_env_args": file_keys,
                     "file_obs_groups": group_keys[0] if group_keys else [], "dataset": None,
                     "policy": list(obs_keys), "env": list(slices)}, "field_max_abs_error": field_err,
@@ -662,6 +667,8 @@ def data_consistency(env, demos_path, obs_keys: Sequence[str], *, dataset_obs_ke
     state_obs = store.state_obs()
     if state_obs.shape[1] != len(idx):
         mismatches.append(f"dataset state vector is {state_obs.shape[1]}-D, the policy's env columns {len(idx)}-D")
+        ds_err = None
+    elif not has_states:
         ds_err = None
     else:
         # against the env's observation computed from the recorded states (what the planner would slice)
@@ -703,7 +710,7 @@ def data_consistency(env, demos_path, obs_keys: Sequence[str], *, dataset_obs_ke
 
     return _py({
         "demos": str(demos_path), "episodes_checked": len(eps), "tol": tol, "state_obs_tol": state_tol,
-        "ok": not mismatches,
+        "ok": not mismatches, "state_checks": has_states,
         "mismatches": mismatches, "warnings": warnings,
         "orders": {"file_env_args": file_keys, "file_obs_groups": group_keys[0] if group_keys else [],
                    "dataset": list(store.obs_keys), "policy": list(obs_keys), "env": list(slices)},
@@ -1262,11 +1269,9 @@ def _summary_lines(report: Mapping[str, Any]) -> list[str]:
             lines.append(f"demo multimodality: chunk spread among {mm['neighbours']} neighbours {mm['spread']['p50']:.3f} "
                          f"(median, normalised units); {mm['split_fraction']:.1%} of neighbourhoods split in two")
         dc = report["data_consistency"]
-        if "skipped" in dc:
-            lines.append(f"data consistency: skipped ({dc['skipped']})")
-        else:
-            lines.append("data consistency: ok" if dc["ok"] else f"data consistency: {len(dc['mismatches'])} MISMATCH(ES): "
-                         + "; ".join(dc["mismatches"][:3]))
+        partial = "" if dc.get("state_checks", True) else " (without the state checks: the demos record no states)"
+        lines.append(f"data consistency: ok{partial}" if dc["ok"] else f"data consistency{partial}: "
+                     f"{len(dc['mismatches'])} MISMATCH(ES): " + "; ".join(dc["mismatches"][:3]))
     lc = report["learning_curves"]
     n_eval = sum(r.get("evaluations", 0) for r in lc["runs"])
     lines.append(f"learning curves: {n_eval} evaluation(s)" + (f" -> {lc['png']}" if lc["png"] else " (nothing to plot)"))

@@ -142,9 +142,10 @@ def test_failure_phases_needs_recorded_states():
 
 def test_a_demo_file_without_states_trains_and_its_state_checks_are_skipped_with_the_reason(tmp_path):
     """`secd demos --no-states` files (about half the size) hold no `states` datasets: the training
-    dataset loads from obs and actions alone, while replay and data consistency, which compare against
-    the states, are reported as skipped with the reason instead of failing on a None array (replay
-    raised, data consistency crashed in np.concatenate), and rendering names the flag."""
+    dataset loads from obs and actions alone. Replay is reported as skipped with the reason (it raised),
+    data consistency runs the checks that need no states (orders, sizes, env config, the dataset) and
+    names the ones it could not run (it crashed in np.concatenate on None), and rendering names the
+    flag."""
     from envs import render
     from secd_jax.data import load_dataset
 
@@ -161,10 +162,19 @@ def test_a_demo_file_without_states_trains_and_its_state_checks_are_skipped_with
     store = load_dataset(str(path), obs_keys=env.obs_keys)
     assert store.num_episodes == 3
     rp = diagnose.replay_demos(env, path, episodes=2)
+    assert "no simulator states" in rp["skipped"] and "--no-states" in rp["skipped"]
+    assert set(diagnose.skipped_sections({"replay_demos": rp})) == {"replay_demos"}
+    # data consistency still runs the checks that need no states, and names the ones it could not run
     dc = diagnose.data_consistency(env, path, env.obs_keys, episodes=2)
-    for section in (rp, dc):
-        assert "no simulator states" in section["skipped"] and "--no-states" in section["skipped"]
-    assert set(diagnose.skipped_sections({"replay_demos": rp, "data_consistency": dc})) == {"replay_demos", "data_consistency"}
+    assert dc["ok"] and dc["state_checks"] is False and dc["dataset_max_abs_error"] is None
+    assert any("no simulator states" in w and "not run" in w for w in dc["warnings"])
+    assert all(v is None for v in dc["field_max_abs_error"].values())
+    other = demos.env_args(env)
+    other["obs_keys"] = list(reversed(env.obs_keys))
+    path2 = tmp_path / "no_states_other_order.hdf5"
+    demos.write_demos(str(path2), eps, other)
+    bad = diagnose.data_consistency(env, path2, env.obs_keys, episodes=2)
+    assert not bad["ok"] and any("obs_keys" in m for m in bad["mismatches"])
     with pytest.raises(ValueError, match="no simulator states.*--no-states"):
         render.render_demo(str(path), 0)
 
