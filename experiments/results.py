@@ -73,6 +73,11 @@ def cell_from_run(run_dir: str | pathlib.Path, *, task: str | None = None, metho
         })
     across = stats.seeds_report([{"best": p["best"]} for p in per_seed])["best"]
     ev = cfg["eval"]
+    data = _data_provenance(run_dir)
+    task_config = {k: cfg["task"][k] for k in ("num_demos", "demo_noise", "env", "obs_keys", "obs_min_range",
+                                               "action_min_range") if k in cfg["task"]}
+    if cfg["task"].get("demos"):  # a given file: num_demos / demo_noise only say what generating would have made
+        task_config = {k: v for k, v in task_config.items() if k not in ("num_demos", "demo_noise")}
     return {
         "task": task or cfg["task"]["name"],
         "method": method or cfg["policy_name"],
@@ -84,10 +89,30 @@ def cell_from_run(run_dir: str | pathlib.Path, *, task: str | None = None, metho
         "best_std": across["std"],
         "eval": {k: ev[k] for k in ("n_execute", "inference_delay", "episode_length", "seed") if k in ev},
         "train": {k: cfg["train"][k] for k in ("steps", "batch_size", "lr", "warmup", "schedule")},
-        "task_config": {k: cfg["task"][k] for k in ("num_demos", "env", "obs_keys", "obs_min_range", "action_min_range")
-                        if k in cfg["task"]},
+        "task_config": task_config,
+        "data": data,
         "network": (cfg["policy"].get("network") or cfg["policy"].get("teacher", {}).get("network") or {}).get("down_dims"),
     }
+
+
+def _data_provenance(run_dir: pathlib.Path) -> dict | None:
+    """What the run learned from: the demos file, its episode counts and the generator's settings (expert
+    noise, attempts, ...), from `data.json` (written when training starts) or results.json's `data`
+    (runs older than data.json); None when neither is there (a run killed before its end, made before
+    data.json existed)."""
+    for name, key in (("data.json", None), ("results.json", "data")):
+        path = run_dir / name
+        if path.exists():
+            doc = json.loads(path.read_text())
+            info = doc if key is None else doc.get(key)
+            if info:
+                keep = ("demos", "episodes", "train_episodes", "val_episodes", "frames")
+                out = {k: info[k] for k in keep if k in info}
+                gen = info.get("generator") or {}
+                out.update({f"generator_{k}": gen[k] for k in ("noise", "seed", "success_rate", "perturb",
+                                                               "grasp_offset") if k in gen})
+                return out
+    return None
 
 
 def unpack_log(log: str | pathlib.Path, out_dir: str | pathlib.Path) -> pathlib.Path:

@@ -5,6 +5,7 @@
     run_dir/metrics.jsonl      one line per logged iteration (per-seed losses) and per evaluation
     run_dir/tensorboard/seed_<s>/  the same scalars as TensorBoard event files (run.tensorboard)
     run_dir/normalizers.json   obs / action normalisers fitted on the training split
+    run_dir/data.json          the demonstrations learned from (path, episode counts, generator), at the start
     run_dir/ckpt_*.npz/.json   checkpoints (see secd_jax.checkpoint); best.npz; last.json
     run_dir/results.json       per-seed best / final-five mean, across-seed mean and std, last eval
     run_dir/videos/*.mp4/.png  rollouts of the final EMA policy; run_dir/clock.png the predicted clock
@@ -232,6 +233,9 @@ def prepare(cfg: config_lib.ExperimentConfig, run_dir: pathlib.Path, normalizers
         "frames": store.num_frames,
         "obs_keys": list(keys),
     }
+    generator = (store.metadata.get("env_args") or {}).get("generator")
+    if isinstance(generator, dict):  # how the demos were made (expert noise, attempts, ...), from `secd demos`
+        info["generator"] = generator
     return Prepared(env, policy, planner, normalizers, keys, idx, dataset, info)
 
 
@@ -387,7 +391,7 @@ RESUMABLE_CHANGES = ("train.devices",)
 
 # What a run writes into its directory: a folder holding only these (a start that died before its
 # first checkpoint, or generated demos) may be reused without run.overwrite.
-RUN_FILES = {"config.json", "normalizers.json", "metrics.jsonl", "demos.hdf5", "tensorboard", "results.json",
+RUN_FILES = {"config.json", "normalizers.json", "data.json", "metrics.jsonl", "demos.hdf5", "tensorboard", "results.json",
              "videos", "clock.png", "best.npz", "best.json"}
 
 
@@ -489,6 +493,9 @@ def run(cfg: config_lib.ExperimentConfig) -> dict[str, Any]:
     if main:
         _io.atomic_write_text(run_dir / "config.json", json.dumps(cfg_dict, indent=1) + "\n")
         normalizer.save(run_dir / "normalizers.json", {"obs": obs_norm, "action": action_norm})
+        # the data provenance now, not only in results.json at the end: a run killed before it finishes
+        # still names the demonstrations it learned from (experiments.results reads it)
+        _io.atomic_write_text(run_dir / "data.json", json.dumps(info, indent=1, default=str) + "\n")
     log(f"{policy.name}: {info['train_episodes']} train / {info['val_episodes']} val episodes, "
         f"{info['frames']} frames; {cfg.train.seeds} seed(s), {cfg.train.steps} steps of batch {cfg.train.batch_size}"
         + ("" if restored is None else " (normalisers restored from the checkpoint)"))

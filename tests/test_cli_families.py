@@ -61,6 +61,7 @@ def _eval_without_demos(workdir, run, capsys):
 def _check(run, summary, policy_name):
     results = json.loads((run / "results.json").read_text())
     assert results["policy"] == policy_name and results["steps"] == 2
+    assert json.loads((run / "data.json").read_text()) == json.loads(json.dumps(results["data"]))
     final = results["final_eval"][0]
     for k in ("episodes", "successes", "mean_length", "policy_calls_mean"):
         assert summary[k] == final[k], (k, summary[k], final[k])

@@ -71,3 +71,29 @@ def test_a_remote_log_unpacks_into_a_run_directory(tmp_path):
     (tmp_path / "empty.log").write_text("nothing\n")
     with pytest.raises(ValueError, match="no CONFIG"):
         results.unpack_log(tmp_path / "empty.log", tmp_path / "x")
+
+
+def test_a_run_killed_before_its_results_still_names_its_demos_from_data_json(tmp_path):
+    """A run stopped by a time limit after its last evaluation has no results.json; its cell must still
+    say what it learned from (data.json is written when training starts). With task.demos given, the
+    config's num_demos / demo_noise (what generating would have made) are not reported as the data."""
+    run = _fake_run(tmp_path, [[0.2, 0.9, 0.7]])
+    cfg = json.loads((run / "config.json").read_text())
+    cfg["task"].update(demos="demos_1000.hdf5", demo_noise=1.0)
+    (run / "config.json").write_text(json.dumps(cfg))
+    assert results.cell_from_run(run)["data"] is None
+    info = {"demos": "demos_1000.hdf5", "episodes": 1000, "train_episodes": 980, "val_episodes": 20, "frames": 50385,
+            "obs_keys": ["tcp_pos"], "generator": {"seed": 0, "noise": 0.3, "attempts": 1024, "success_rate": 1.0}}
+    (run / "data.json").write_text(json.dumps(info))
+    cell = results.cell_from_run(run)
+    assert cell["data"] == {"demos": "demos_1000.hdf5", "episodes": 1000, "train_episodes": 980, "val_episodes": 20,
+                            "frames": 50385, "generator_noise": 0.3, "generator_seed": 0, "generator_success_rate": 1.0}
+    assert "num_demos" not in cell["task_config"] and "demo_noise" not in cell["task_config"]
+    # a run older than data.json: results.json's data, when it finished
+    (run / "data.json").unlink()
+    (run / "results.json").write_text(json.dumps({"data": dict(info, episodes=64)}))
+    assert results.cell_from_run(run)["data"]["episodes"] == 64
+    # generated demos (no task.demos): the config's count is what was made
+    cfg["task"]["demos"] = None
+    (run / "config.json").write_text(json.dumps(cfg))
+    assert results.cell_from_run(run)["task_config"]["num_demos"] == 200

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import csv
 import json
+import pathlib
 
 import pytest
 
@@ -244,6 +245,10 @@ def test_tiny_grid_runs_is_interrupted_resumes_skips_and_reports_its_cells_numbe
     monkeypatch.setattr(progress.Checkpointer, "__call__", original)
     st = grid.cell_state(spec, student)
     assert st["state"] == "partial" and st["step"] == 2 and ran == [teacher.run_dir, student.run_dir]
+    # the killed cell left no results.json, but names its demonstrations (experiments.results reads it)
+    data = json.loads((pathlib.Path(student.run_dir) / "data.json").read_text())
+    assert not (pathlib.Path(student.run_dir) / "results.json").exists()
+    assert data["episodes"] == data["train_episodes"] + data["val_episodes"] > 0 and data["frames"] > 0
 
     # 3. resumed: the teacher is skipped, the student continues from step 2 to 4
     capsys.readouterr()
