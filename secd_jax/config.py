@@ -184,12 +184,18 @@ def preset(name: str) -> ExperimentConfig:
             eval=EvalConfig(num_episodes=100),
             run=RunConfig(out_dir="runs/quickstart", eval_every=10, checkpoint_every=10, videos=2),
         )
-    if name in ("cup_place", "conveyor_cup"):  # the SECD paper's simulation settings
+    if name in ("cup_place", "conveyor_cup"):
+        # The SECD paper's simulation network, optimiser and batch, with the data and schedule that were
+        # measured to work on one H100 (experiments/results/cup_place_gpu_h100.json,
+        # conveyor_cup_gpu_h100.json): 1000 expert demos (at the paper's 200 the policies reached less,
+        # cup_place_gpu_h200.json and the CPU runs in the README), 10k steps with an evaluation of 1000
+        # episodes and a checkpoint every 2500 (every method's best came at 2500-5000 steps and most fell
+        # after it, so the paper's 100k steps with sparse evaluations would report a worse policy).
         return ExperimentConfig(
-            task=TaskConfig(name=name, num_demos=200),
-            train=TrainConfig(steps=100_000, batch_size=100, steps_per_iter=500),
-            eval=EvalConfig(num_episodes=100),
-            run=RunConfig(out_dir=f"runs/{name}", eval_every=20, checkpoint_every=20),
+            task=TaskConfig(name=name, num_demos=1000),
+            train=TrainConfig(steps=10_000, batch_size=100, steps_per_iter=500),
+            eval=EvalConfig(num_episodes=1000),
+            run=RunConfig(out_dir=f"runs/{name}", eval_every=5, checkpoint_every=5),
         )
     if name in ROBOMIMIC_PRESETS:
         # The SECD paper's RoboMimic protocol (state-based, Table 2): 2 observation steps and 16 predicted

@@ -117,3 +117,16 @@ def test_backbone_overrides_have_one_definition():
         assert (cfg.policy.teacher.horizon, cfg.policy.teacher.network.embed_dim) == (8, 8)
         with pytest.raises(ValueError, match="unknown config key 'policy.sampler2'"):
             config.apply_overrides(cfg, ["policy.sampler2=1"])
+
+
+@pytest.mark.parametrize("name", ["cup_place", "conveyor_cup"])
+def test_paper_size_presets_carry_the_recipe_measured_on_the_gpu(name):
+    """The recipe of experiments/results/{cup_place,conveyor_cup}_gpu_h100.json: 1000 demos, the paper's
+    network and batch, 10k steps, 1000 evaluation episodes every 2500 steps, and a checkpoint at every
+    evaluation (best.npz is then the best evaluated policy: the best came at 2500-5000 steps)."""
+    cfg = config.preset(name)
+    assert cfg.task.num_demos == 1000 and cfg.task.demos is None
+    assert cfg.policy.network.down_dims == (256, 512, 1024) and cfg.train.batch_size == 100
+    assert cfg.train.steps == 10_000 and cfg.train.lr == 1e-4
+    assert cfg.run.eval_every * cfg.train.steps_per_iter == 2500 and cfg.run.checkpoint_every == cfg.run.eval_every
+    assert cfg.eval.num_episodes == 1000
