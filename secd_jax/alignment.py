@@ -71,3 +71,24 @@ def curve_targets(actions: jax.Array, phi_star: jax.Array, num_samples: int) -> 
     left = curve_lib.gather_rows(actions, idx)
     right = curve_lib.gather_rows(actions, idx + 1)
     return left + jnp.clip(t, 0.0, 1.0)[..., None] * (right - left)
+
+
+def target_decode(actions: jax.Array, phi_star: jax.Array, num_knots: int, num_samples: int) -> jax.Array:
+    """What the alignment losses' own optimum decodes to: `[..., H, Da]`.
+
+    The clock loss is zero at phi = phi*; the curve loss is smallest at the knots C `[L, Da]` that fit
+    Q*(s_j) (`curve_targets`, J samples) best in least squares on the hat basis (exactly Q*(s_j) when
+    L = J, whose knots and samples coincide). This returns Q_C(phi*_h). Where it differs from the
+    expert chunk `actions`, the alignment terms pull the decoded actions away from what the drifting
+    term pulls them to: the polyline through (phi*_h, a*_h) has its corners at phi*, the curve's at
+    s_l = l/(L-1), and corners that fall between knots are cut. With a uniform clock and L = J = H
+    (variant B) it is exact.
+    """
+    num_knots = check_int("num_knots", num_knots, min_value=2)
+    q_star = curve_targets(actions, phi_star, num_samples)  # [..., J, Da]
+    if num_knots == num_samples:
+        knots = q_star
+    else:
+        basis = curve_lib.basis(curve_lib.uniform_samples(num_samples, q_star.dtype), num_knots)  # [J, L]
+        knots = jnp.einsum("lj,...jd->...ld", jnp.linalg.pinv(basis), q_star)
+    return curve_lib.evaluate_unchecked(knots, jnp.asarray(phi_star, q_star.dtype))

@@ -10,6 +10,8 @@ Each diagnostic is a function that returns a JSON-serialisable dict:
                                             state: determinism and action scaling
     demo_multimodality(store)               the spread of action chunks among nearest-neighbour observations
                                             of other demos, and how often it splits into two modes
+    alignment_targets(store, norm, cfg)     how far the optimum of SECD's clock and curve losses decodes
+                                            from the demonstration chunks (corners the L knots cut)
     placement_margin(env, path)             how far from the goal the demonstrations leave the cup, against
                                             the success radius (expert precision)
     data_consistency(env, path, keys)       observation field order in the file, the dataset and the env;
@@ -758,6 +760,16 @@ def placement_margin(env, demos_path, *, max_episodes: int | None = None) -> dic
                 "at_success": dist(at_success), "at_end": dist(at_end), "margin": r - float(np.max(at_end))})
 
 
+def _chunks(actions: np.ndarray, episode_ends: np.ndarray, horizon: int) -> tuple[np.ndarray, np.ndarray]:
+    """Every frame's H-step chunk of `actions` [N, Da] `[N, H, Da]` (the last action repeated past an
+    episode's end), and each frame's episode index [N]."""
+    ends = np.asarray(episode_ends)
+    starts = np.concatenate([[0], ends[:-1]])
+    episode = np.repeat(np.arange(len(ends)), ends - starts)
+    idx = np.arange(len(actions))[:, None] + np.arange(horizon)[None]
+    return actions[np.minimum(idx, ends[episode][:, None] - 1)], episode
+
+
 def demo_multimodality(store, *, horizon: int = 16, neighbours: int = 8, anchors: int = 2000, seed: int = 0,
                        split_ratio: float = 0.8, min_share: float = 0.25, action_min_range: float = 0.05) -> dict[str, Any]:
     """Are the demonstrations multimodal: do nearby observations of different demos get different chunks?
@@ -783,10 +795,8 @@ def demo_multimodality(store, *, horizon: int = 16, neighbours: int = 8, anchors
     half = np.maximum(hi - lo, action_min_range) / 2
     act = (act - (lo + hi) / 2) / half
     ends = np.asarray(store.episode_ends)
-    starts = np.concatenate([[0], ends[:-1]])
-    episode = np.repeat(np.arange(len(ends)), ends - starts)
-    idx = np.arange(len(act))[:, None] + np.arange(horizon)[None]
-    chunks = act[np.minimum(idx, ends[episode][:, None] - 1)].reshape(len(act), -1)  # [N, H*Da]
+    chunks, episode = _chunks(act, ends, horizon)
+    chunks = chunks.reshape(len(act), -1)  # [N, H*Da]
     rng = np.random.default_rng(seed)
     picks = rng.choice(len(act), size=min(anchors, len(act)), replace=False)
     spreads, splits, dists = [], [], []
@@ -814,6 +824,64 @@ def demo_multimodality(store, *, horizon: int = 16, neighbours: int = 8, anchors
                            "max": float(spreads.max())},
                 "split_fraction": float(np.mean(splits)), "obs_distance_mean": float(np.mean(dists)),
                 "split_ratio": split_ratio, "min_share": min_share})
+
+
+
+
+def alignment_targets(store, action_norm, policy_cfg, *, windows: int = 4096, seed: int = 0,
+                      jump_share: float = 0.3) -> dict[str, Any]:
+    """How far the optimum of SECD's clock and curve losses decodes from the demonstration chunks.
+
+    store: `experiment.load_store` (actions as the policy learns them); action_norm: the run's action
+    NormParams; policy_cfg: its `SECDConfig` (horizon, eps, eta, L = num_knots, J = num_curve_samples,
+    variant: B reads the targets on the uniform clock). Per chunk (up to `windows`, drawn at random),
+    phi* and Q* from the normalised chunk (`alignment.progress_targets` / `curve_targets`), decoded
+    by `alignment.target_decode` and unnormalised, against the recorded chunk: the decoded actions the
+    alignment terms pull towards while the drifting term pulls towards the chunk itself. Where a single
+    step takes more than `jump_share` of the clock (a gripper flip, in Cup Place) the chunk is a 'jump'
+    chunk. Errors per step, Euclidean over each action group, in action units (set-point metres for
+    dpos with task.action_repr='setpoint'): median / p90 / p99 / max over jump and other chunks, for
+    the run's L and J and for twice both (what more knots would buy).
+    """
+    import jax.numpy as jnp
+
+    from secd_jax import alignment, clock, normalizer
+
+    h = policy_cfg.horizon
+    chunks, _ = _chunks(np.asarray(store.actions, np.float32), store.episode_ends, h)
+    rng = np.random.default_rng(seed)
+    if len(chunks) > windows:
+        chunks = chunks[np.sort(rng.choice(len(chunks), windows, replace=False))]
+    norm = jnp.asarray(normalizer.normalize(action_norm, jnp.asarray(chunks)))
+    uniform = policy_cfg.variant == "B"
+    phi = (jnp.broadcast_to(clock.uniform_nodes(h), norm.shape[:2]) if uniform
+           else alignment.progress_targets(norm, policy_cfg.eps, policy_cfg.eta))
+    biggest = np.asarray(jnp.max(jnp.diff(phi, axis=-1), axis=-1))
+    jump = biggest > jump_share
+    da = chunks.shape[-1]
+    groups = {"all": (0, da), **(ACTION_GROUPS if da == 10 else {})}
+    knots = policy_cfg.num_knots or h
+    samples = policy_cfg.num_curve_samples or h
+
+    def errors(n_knots, n_samples):
+        dec = normalizer.unnormalize(action_norm, alignment.target_decode(norm, phi, n_knots, n_samples))
+        err = np.asarray(dec, np.float64) - chunks
+        out = {}
+        for name, (a, b) in groups.items():
+            per_step = np.linalg.norm(err[..., a:b], axis=-1)  # [W, H]
+            out[name] = {which: None if not m.any() else {
+                "p50": float(np.median(per_step[m])), "p90": float(np.percentile(per_step[m], 90)),
+                "p99": float(np.percentile(per_step[m], 99)), "max": float(per_step[m].max())}
+                for which, m in (("jump", jump), ("other", ~jump))}
+        return {"num_knots": n_knots, "num_curve_samples": n_samples, "error": out}
+
+    return _py({"variant": policy_cfg.variant, "uniform_clock": uniform, "windows": len(chunks), "horizon": h,
+                "jump_share": jump_share, "jump_fraction": float(jump.mean()),
+                "largest_clock_step": {"jump_p50": float(np.median(biggest[jump])) if jump.any() else None,
+                                       "other_p50": float(np.median(biggest[~jump])) if (~jump).any() else None,
+                                       "uniform": 1.0 / (h - 1)},
+                "run": errors(knots, samples), "doubled": errors(2 * knots, 2 * samples),
+                "units": "action (set-point metres for dpos with task.action_repr='setpoint')"})
 
 
 def failure_phases(env, rollout_result: Mapping[str, Any]) -> dict[str, Any]:
@@ -1268,6 +1336,15 @@ def _summary_lines(report: Mapping[str, Any]) -> list[str]:
         if mm:
             lines.append(f"demo multimodality: chunk spread among {mm['neighbours']} neighbours {mm['spread']['p50']:.3f} "
                          f"(median, normalised units); {mm['split_fraction']:.1%} of neighbourhoods split in two")
+        at = report.get("alignment_targets")
+        if at and "skipped" not in at:
+            def _p90(run):
+                e = run["error"].get("dpos") or run["error"]["all"]
+                return "n/a" if e["jump"] is None else f"{e['jump']['p90']:.4f}"
+            lines.append(f"alignment targets: one step takes > {at['jump_share']:.0%} of the clock in "
+                         f"{at['jump_fraction']:.0%} of chunks; there the clock and curve losses' optimum decodes "
+                         f"{_p90(at['run'])} (p90, action units, dpos) off the chunk at L = J = {at['run']['num_knots']}, "
+                         f"{_p90(at['doubled'])} at {at['doubled']['num_knots']}")
         dc = report["data_consistency"]
         partial = "" if dc.get("state_checks", True) else " (without the state checks: the demos record no states)"
         lines.append(f"data consistency: ok{partial}" if dc["ok"] else f"data consistency{partial}: "
@@ -1373,6 +1450,11 @@ def main(argv: list[str] | None = None) -> int:
             report["open_loop_error"] = {"error": f"the policy's fields cannot be read from {demos_path}: {exc}"}
         else:
             report["demo_multimodality"] = demo_multimodality(store, horizon=prep.policy.horizon)
+            if any(getattr(cfg.policy, "effective_lambdas", (0.0, 0.0))):
+                report["alignment_targets"] = alignment_targets(store, prep.normalizers["action"], cfg.policy)
+            else:
+                report["alignment_targets"] = {"skipped": f"{prep.policy.name} trains without SECD's clock and curve "
+                                                          "alignment losses"}
             train_store, val_store = data_lib.split_store(store)
             report["open_loop_error"] = open_loop_error(prep, params, train_store, val_store, num_windows=a.windows,
                                                         key=jax.random.PRNGKey(0), n_execute=cfg.eval.n_execute)

@@ -75,3 +75,37 @@ def test_curve_targets_bad_phi_shape():
         alignment.curve_targets(np.zeros((4, 2)), np.zeros((5,)), 4)
     with pytest.raises(ValueError, match="num_samples must be >= 2"):
         alignment.curve_targets(np.zeros((4, 2)), np.linspace(0, 1, 4), 1)
+
+
+# ------------------------------------------------------------------ the alignment optimum's decode
+def _chunk_with_a_gripper_flip(h=16, flip=8, speed=1.0):
+    """A set-point moving at constant speed with a gripper command that flips -1 -> 1 at step `flip`:
+    the flip takes most of the clock's progress, as at a Cup Place grasp. [H, 4]"""
+    t = np.arange(h, dtype=np.float32)
+    pos = speed * np.stack([0.01 * t, 0.02 * t, -0.005 * t], -1)
+    grip = np.where(t >= flip, 1.0, -1.0).astype(np.float32)[:, None]
+    return jnp.asarray(np.concatenate([pos, grip], -1))
+
+
+def test_target_decode_is_exact_for_a_uniform_clock_and_for_constant_speed():
+    a = _chunk_with_a_gripper_flip()
+    uniform = clock.uniform_nodes(16)
+    np.testing.assert_allclose(alignment.target_decode(a, uniform, 16, 16), a, atol=1e-6)  # variant B
+    ramp = jnp.linspace(0.0, 1.0, 16)[:, None] * jnp.array([1.0, -2.0, 0.5])  # constant speed: phi* uniform
+    phi = alignment.progress_targets(ramp, 1e-4, 1e-4)
+    np.testing.assert_allclose(alignment.target_decode(ramp, phi, 16, 16), ramp, atol=1e-5)
+
+
+def test_target_decode_cuts_the_corners_of_flip_chunks_and_more_knots_cut_less():
+    """With the paper's L = J = H the optimum of the clock and curve losses decodes off the expert chunks
+    where the clock spends its progress on the gripper flip; more knots and samples cut less (on
+    average over where the flip falls: one chunk's error depends on where its corners meet the knots)."""
+    a = jnp.stack([_chunk_with_a_gripper_flip(flip=f, speed=v) for f in range(2, 15) for v in (0.5, 1.0, 2.0)])
+    phi = alignment.progress_targets(a, 1e-4, 1e-4)  # [N, H]
+    assert float(jnp.min(jnp.max(jnp.diff(phi), -1))) > 0.5  # the flip takes most of the progress
+    err = {n: float(jnp.mean(jnp.abs(alignment.target_decode(a, phi, n, n) - a)[..., :3])) for n in (16, 32, 64)}
+    assert err[16] > 1e-4 and err[32] < 0.75 * err[16] and err[64] < 0.75 * err[32], err
+    # L != J: the least-squares knots through the J samples (and each chunk decodes on its own)
+    lsq = alignment.target_decode(a, phi, 16, 32)
+    assert lsq.shape == a.shape and float(jnp.mean(jnp.abs(lsq - a)[..., :3])) < 2 * err[16]
+    np.testing.assert_allclose(alignment.target_decode(a[3], phi[3], 16, 32), lsq[3], atol=1e-5)

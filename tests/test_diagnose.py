@@ -222,6 +222,44 @@ def test_demo_multimodality_tells_two_modes_from_one():
     assert one["anchors"] == 200 and one["episodes"] == 40 and one["obs_distance_mean"] < 0.2
 
 
+def _grasp_store(episodes: int = 12, T: int = 40):
+    """10-D set-point actions of gripper envs: the TCP set-point moves at constant speed (a different
+    speed per episode), the rotation is fixed, and the gripper command flips 0 -> 1 mid-episode (a grasp)."""
+    from secd_jax.data.episodes import EpisodeStore
+
+    acts = []
+    for e in range(episodes):
+        t = np.arange(T, dtype=np.float32)[:, None]
+        pos = (0.002 + 0.0005 * e) * t * np.array([[1.0, -0.5, 0.2]], np.float32)
+        rot = np.tile(np.array([[1, 0, 0, 0, 1, 0]], np.float32), (T, 1))
+        grip = (t >= T // 2 + e % 5).astype(np.float32)
+        acts.append(np.concatenate([pos, rot, grip], -1))
+    actions = np.concatenate(acts)
+    return EpisodeStore(obs={"x": np.zeros((len(actions), 1), np.float32)}, actions=actions,
+                        episode_ends=np.arange(1, episodes + 1) * T)
+
+
+def test_alignment_targets_measure_the_corners_the_clock_and_curve_optimum_cuts():
+    """SECD-D's alignment optimum decodes off the chunks where the gripper flip takes most of the clock
+    (and less so with twice the knots); variant B's uniform clock at L = J = H decodes them exactly."""
+    from secd_jax import normalizer
+    from secd_jax.policies import SECDConfig
+
+    store = _grasp_store()
+    norm = normalizer.fit(store.actions, min_range=0.05)
+    d = diagnose.alignment_targets(store, norm, SECDConfig(variant="D"), windows=400)
+    json.dumps(d)
+    assert d["windows"] == 400 and 0.2 < d["jump_fraction"] < 0.8
+    assert d["largest_clock_step"]["jump_p50"] > 0.3 > d["largest_clock_step"]["other_p50"]
+    run, doubled = d["run"]["error"]["dpos"]["jump"], d["doubled"]["error"]["dpos"]["jump"]
+    assert d["run"]["num_knots"] == 16 and d["doubled"]["num_knots"] == 32
+    assert run["p90"] > 1e-4 and doubled["p90"] < 0.75 * run["p90"], (run, doubled)
+    assert d["run"]["error"]["rot6d"]["jump"]["max"] < 1e-6  # a constant dimension is decoded exactly
+    b = diagnose.alignment_targets(store, norm, SECDConfig(variant="B"), windows=400)
+    assert b["uniform_clock"] and b["jump_fraction"] == 0.0 and b["run"]["error"]["dpos"]["jump"] is None
+    assert b["run"]["error"]["all"]["other"]["max"] < 1e-5
+
+
 def _eval_row(step, rates, n=20):
     return {"kind": "eval", "step": step, "per_seed": [
         {"success_rate": r, "success_ci95": list(wilson_interval(round(r * n), n)), "episodes": n} for r in rates]}
