@@ -634,8 +634,9 @@ def test_main_end_to_end_on_a_hand_made_checkpoint(cup_demos, tmp_path, capsys):
     assert report["open_loop_error"]["train"]["windows"] == 16
     assert 0 <= report["placement_margin"]["at_end"]["max"] < env.config.success_radius  # the demos all succeed
     assert 0 <= report["demo_multimodality"]["split_fraction"] <= 1
+    assert report["alignment_targets"]["run"]["num_knots"] == 16 and 0 <= report["alignment_targets"]["jump_fraction"] <= 1
     printed = capsys.readouterr().out
-    assert "demo placements:" in printed and "demo multimodality:" in printed
+    assert "demo placements:" in printed and "demo multimodality:" in printed and "alignment targets:" in printed
     with pytest.raises(SystemExit, match="seed-index"):
         diagnose.main(["--checkpoint", str(ckpt), "--seed-index", "3"])
 
