@@ -826,8 +826,6 @@ def demo_multimodality(store, *, horizon: int = 16, neighbours: int = 8, anchors
                 "split_ratio": split_ratio, "min_share": min_share})
 
 
-
-
 def alignment_targets(store, action_norm, policy_cfg, *, windows: int = 4096, seed: int = 0,
                       jump_share: float = 0.3) -> dict[str, Any]:
     """How far the optimum of SECD's clock and curve losses decodes from the demonstration chunks.
