@@ -91,6 +91,25 @@ def test_decoded_actions_follow_the_heads(policies, params):
     assert float(jnp.std(out["phi"][..., 1:-1] - clock.uniform_nodes(16)[1:-1])) > 1e-4  # clock moved
 
 
+def test_latent_scale_scales_the_sampled_latent_only(policies, params):
+    """latent_scale = 0 samples the generator at z = 0 for every key; 0.5 samples it at 0.5 z; the
+    training loss does not depend on it."""
+    p = jax.tree.map(lambda x: x, params["D"])
+    key = jax.random.PRNGKey(3)
+    p["heads"] = jax.tree.map(lambda x: jax.random.normal(key, x.shape) * 0.3, p["heads"])  # latent-dependent output
+    obs = _batch()["obs"]
+    half, zero = _policy("D", latent_scale=0.5), _policy("D", latent_scale=0.0)
+    k1, k2 = jax.random.PRNGKey(1), jax.random.PRNGKey(2)
+    a1, a2 = zero.sample(p, obs, k1), zero.sample(p, obs, k2)
+    np.testing.assert_array_equal(a1, a2)
+    np.testing.assert_allclose(a1, _generate(zero)(p, obs, jnp.zeros((4, 1, 16, 3)))["actions"][:, 0], atol=1e-6)
+    assert float(jnp.abs(policies["D"].sample(p, obs, k1) - a1).max()) > 1e-3  # the default draws z ~ N(0, I)
+    z = jax.random.normal(k1, (4, 1, 16, 3))
+    np.testing.assert_allclose(half.sample(p, obs, k1), _generate(half)(p, obs, 0.5 * z)["actions"][:, 0], atol=1e-5)
+    batch = _batch()
+    np.testing.assert_allclose(zero.loss(p, batch, k1)[0], policies["D"].loss(p, batch, k1)[0], rtol=1e-6)
+
+
 def test_l_not_equal_h_resamples_the_curve():
     pol = secd.make(SECDConfig(variant="D", num_knots=6, num_candidates=2, network=TINY), OBS, 3)
     p = pol.init(jax.random.PRNGKey(0))
@@ -124,6 +143,7 @@ def test_loss_gradients_reach_every_head(policies, params):
         (dict(variant="E"), "variant must be one of"),
         (dict(eps=0.5), "eps must lie in"),
         (dict(num_candidates=0), "num_candidates must be >= 1"),
+        (dict(latent_scale=-0.5), "latent_scale must lie in"),
     ],
 )
 def test_bad_config(kwargs, match):

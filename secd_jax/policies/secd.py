@@ -59,6 +59,10 @@ class SECDConfig(BackboneFields):
     positive_space: where neighbours are measured: 'obs' (the flattened normalised observation, all
       history steps) or 'embedding' (the encoder's output, detached and L2-normalised, as IDP).
       With DP's identity state encoder the embedding is the observation's direction only.
+    latent_scale: inference only: the sampled latent is latent_scale * z, z ~ N(0, I) (1 = the paper;
+      0 = the generator's output at z = 0, deterministic). Training always draws z ~ N(0, I). Below 1
+      the policy commits less to the spread of the demonstrations (per-episode expert styles the
+      observation cannot tell apart), as the truncation trick of GANs.
     """
 
     variant: str = "D"
@@ -77,6 +81,7 @@ class SECDConfig(BackboneFields):
     num_positives: int = 1
     positive_temperature: float = 1.0
     positive_space: str = "obs"
+    latent_scale: float = 1.0
 
     def __post_init__(self):
         if self.curve_head_init not in ("zero", "default"):
@@ -94,6 +99,7 @@ class SECDConfig(BackboneFields):
         V.check_float("SECDConfig.lambda_clock", self.lambda_clock, low=0.0)
         V.check_float("SECDConfig.lambda_curve", self.lambda_curve, low=0.0)
         V.check_float("SECDConfig.affinity_floor", self.affinity_floor, low=0.0)
+        V.check_float("SECDConfig.latent_scale", self.latent_scale, low=0.0)
         temps = tuple(self.temperatures)
         if not temps:
             raise ValueError("SECDConfig.temperatures must be non-empty")
@@ -233,7 +239,7 @@ def make(cfg: SECDConfig, obs_spec: Any, action_dim: int) -> Policy:
     def sample_fn(params, obs, key, *, return_clock: bool = False):
         """ONE latent per observation, ONE network evaluation: actions `[B, H, Da]` (and phi `[B, H]`)."""
         b = _batch_size(obs)
-        z = jax.random.normal(key, (b, 1, h, da), jnp.float32)
+        z = cfg.latent_scale * jax.random.normal(key, (b, 1, h, da), jnp.float32)
         out = generate(params, obs, z)
         actions = out["actions"][:, 0]
         if return_clock:
