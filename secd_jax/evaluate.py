@@ -139,7 +139,8 @@ def make_rollout(
     """rollout(params, keys [E, 2]) -> per-episode results (jitted, vmapped over episodes).
 
     Results: success [E] bool, length [E] int32 (control steps until done), policy_calls [E] int32,
-    obs_min / obs_max [E, Do] (raw observations seen while the episode was live), phi [E, n_chunks, H]
+    obs_min / obs_max [E, Do] (raw finite observations seen while the episode was live), diverged [E]
+    bool (the episode ended on a non-finite observation: the simulation blew up), phi [E, n_chunks, H]
     (planners with a clock only), and the env's final `info` entries named in info_keys that it has
     (conveyor: active / delivered / failed [E, N], is_pair [E]); with record_qpos, states [E, T, S]
     (qpos, qvel, mocap_pos after each step: what `envs.render.render_states` replays).
@@ -207,8 +208,11 @@ def make_rollout(
                 nxt = env.step(state, action)
                 state = select_state(active, nxt, state)  # Warp's batch-shared buffers stay shared
                 hist = jnp.where(active, jnp.concatenate([hist[1:], nxt.obs[None]], 0), hist)
-                lo = jnp.where(active, jnp.minimum(lo, nxt.obs), lo)
-                hi = jnp.where(active, jnp.maximum(hi, nxt.obs), hi)
+                # Finite values only: a world that blew up (the env ends the episode) would make the
+                # range NaN for every dimension; `diverged` counts those episodes instead.
+                seen = active & jnp.isfinite(nxt.obs)
+                lo = jnp.where(seen, jnp.minimum(lo, nxt.obs), lo)
+                hi = jnp.where(seen, jnp.maximum(hi, nxt.obs), hi)
                 out = None
                 if record_qpos:  # the renderer's state layout: qpos, qvel, mocap_pos
                     out = jnp.concatenate([state.data.qpos, state.data.qvel, env.mocap_pos(state).reshape(-1)])
@@ -220,7 +224,8 @@ def make_rollout(
         carry = (state, hist, steps, jnp.zeros((), jnp.int32), state.obs, state.obs)
         (state, _, steps, calls, lo, hi), (phi, qpos, label) = jax.lax.scan(chunk_body, carry,
                                                                             jax.random.split(k_run, n_chunks))
-        out = {"success": state.info["success"], "length": steps, "policy_calls": calls, "obs_min": lo, "obs_max": hi}
+        out = {"success": state.info["success"], "length": steps, "policy_calls": calls, "obs_min": lo, "obs_max": hi,
+               "diverged": ~jnp.all(jnp.isfinite(state.obs))}
         if phi is not None:
             out["phi"] = phi
         out.update({k: state.info[k] for k in info_keys if k in state.info})

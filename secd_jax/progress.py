@@ -142,7 +142,9 @@ class Evaluator:
         self.log(f"step {step}: success {np.mean(rates):.3f} per seed {rates} "
                  f"(95% CI seed 0: [{results[0]['success_ci95'][0]:.2f}, {results[0]['success_ci95'][1]:.2f}])"
                  + (f"; inputs: {ood['episodes_outside_any']:.0%} of episodes left the training range, furthest "
-                    f"{ood['worst']} at |{ood['worst_max_abs']:.1f}|" if ood else ""))
+                    f"{ood['worst']} at |{ood['worst_max_abs']:.1f}|" if ood else "")
+                 + (f"; {[r['diverged_episodes'] for r in results]} episodes per seed ended on a non-finite "
+                    "observation (the simulation blew up)" if any(r.get("diverged_episodes") for r in results) else ""))
 
 
 class Checkpointer:

@@ -64,6 +64,8 @@ def summarize(results: Mapping[str, Any]) -> dict[str, Any]:
         "mean_length_success": float(r["length"][r["success"]].mean()) if k else None,
         "policy_calls_mean": float(r["policy_calls"].mean()),
     }
+    if "diverged" in r:  # episodes that ended on a non-finite observation: the simulation blew up
+        out["diverged_episodes"] = int(r["diverged"].astype(bool).sum())
     if "delivered" in r and "active" in r:
         active, delivered = r["active"].astype(bool), r["delivered"].astype(bool)
         _cups(out, "", delivered[active])

@@ -229,6 +229,42 @@ def test_rollout_records_the_range_of_observations_and_the_report_flags_excursio
     assert rep["worst"] == "x" and rep["episodes_outside_any"] == 1.0 and rep["worst_max_abs"] > 2.9
 
 
+class BlowUpEnv(CounterEnv):
+    """CounterEnv whose world blows up (NaN observation, episode over) once x passes `blow_at`, as an
+    MJX env's nan_guard ends an episode whose state went non-finite."""
+
+    def __init__(self, blow_at):
+        super().__init__(goal=1e9)
+        self.blow_at = blow_at
+
+    def step(self, state, action):
+        nxt = super().step(state, action)
+        blown = nxt.obs[0] > self.blow_at
+        return nxt.replace(obs=jnp.where(blown, jnp.nan, nxt.obs), done=nxt.done | blown)
+
+
+def test_an_episode_that_blows_up_is_counted_and_leaves_the_observation_range_finite():
+    """Before: one NaN episode made obs_min / obs_max NaN, so the range report's every dimension was NaN
+    (seen on the GPU: 'furthest tcp_pos[0] at |nan|') and nothing counted the blown-up episodes."""
+    cfg = evaluate.EvalConfig(num_episodes=2)
+    keys = evaluate.episode_keys(cfg)
+    x0 = jax.vmap(lambda k: CounterEnv().reset(jax.random.split(k)[0]).obs[0])(keys)
+    # x0 + 0.25 t for 40 steps ends at x0 + 10: only the episode that starts right of the middle passes it
+    assert float(jnp.max(x0) - jnp.min(x0)) > 0.25
+    env = BlowUpEnv(blow_at=float(jnp.mean(x0)) + 10.0 - 0.25 * 0.5)
+    res = jax.device_get(evaluate.make_rollout(env, _chunk_planner(0.25), cfg)(None, keys))
+    blown = int(np.argmax(x0))
+    assert res["diverged"].tolist() == [i == blown for i in range(2)]
+    assert np.isfinite(res["obs_min"]).all() and np.isfinite(res["obs_max"]).all()
+    assert res["obs_max"][blown, 0] <= env.blow_at and res["length"][blown] < 40
+    summary = stats.summarize(res)
+    assert summary["diverged_episodes"] == 1 and summary["successes"] == 0
+    from secd_jax import normalizer
+
+    rep = stats.obs_range_report(res["obs_min"], res["obs_max"], normalizer.fit(np.array([[0.0, 0.0], [20.0, 40.0]])))
+    assert np.isfinite(rep["worst_max_abs"])
+
+
 @pytest.mark.slow
 def test_all_seeds_in_one_program_equal_the_per_seed_evaluations():
     """evaluate.over_seeds (vmap over the params' seed axis, the episodes shared) gives every seed the
