@@ -92,7 +92,36 @@ def cell_from_run(run_dir: str | pathlib.Path, *, task: str | None = None, metho
         "task_config": task_config,
         "data": data,
         "network": (cfg["policy"].get("network") or cfg["policy"].get("teacher", {}).get("network") or {}).get("down_dims"),
+        "policy_settings": policy_settings(cfg),
     }
+
+
+# Policy fields that the method name or the `network` entry already tell.
+_SETTINGS_SHOWN_ELSEWHERE = ("__class__", "network", "teacher", "variant")
+
+
+def policy_settings(cfg: dict) -> dict[str, Any]:
+    """The fields of a saved run config's policy that differ from its method's defaults
+    (`registry.default_config`): what makes this cell a variant of the method, e.g. SECD-D with
+    {'lambda_clock': 0.1}. {} for a family the registry does not know."""
+    from secd_jax import config as config_lib
+    from secd_jax.policies import registry
+
+    try:
+        default = config_lib.to_dict(registry.default_config(cfg["policy_name"]))
+    except (KeyError, ValueError):
+        return {}
+    return {k: v for k, v in cfg["policy"].items()
+            if k not in _SETTINGS_SHOWN_ELSEWHERE and k in default and v != default[k]}
+
+
+def _settings_text(cell: dict) -> str:
+    """The table's settings column: the policy's non-default fields and the number of demos."""
+    parts = [f"{k}={v}" for k, v in (cell.get("policy_settings") or {}).items()]
+    episodes = (cell.get("data") or {}).get("episodes")
+    if episodes is not None:
+        parts.append(f"{episodes} demos")
+    return ", ".join(parts)
 
 
 def _data_provenance(run_dir: pathlib.Path) -> dict | None:
@@ -166,9 +195,10 @@ def load(paths: Sequence[str | pathlib.Path]) -> list[dict]:
 
 
 def markdown_table(docs: list[dict]) -> str:
-    """One row per cell: task, method, best success (mean over seeds, spread or Wilson CI), steps, device."""
-    lines = ["| task | method | best success | final-5 mean | seeds x episodes | steps | device, file |",
-             "|---|---|---|---|---|---|---|"]
+    """One row per cell: task, method, its settings (`policy_settings` and the demos), best success (mean
+    over seeds, spread or Wilson CI), steps, device."""
+    lines = ["| task | method | settings | best success | final-5 mean | seeds x episodes | steps | device, file |",
+             "|---|---|---|---|---|---|---|---|"]
     for doc in docs:
         for c in doc["cells"]:
             best = [p["best"] for p in c["per_seed"]]
@@ -178,7 +208,7 @@ def markdown_table(docs: list[dict]) -> str:
             else:
                 lo, hi = c["per_seed"][0].get("best_ci95", [np.nan, np.nan])
                 spread = f" [{lo:.3f}, {hi:.3f}]"
-            lines.append(f"| {c['task']} | {c['method']} | {np.mean(best):.3f}{spread} | {final5:.3f} | "
+            lines.append(f"| {c['task']} | {c['method']} | {_settings_text(c)} | {np.mean(best):.3f}{spread} | {final5:.3f} | "
                          f"{c['seeds']} x {c['episodes']} | {c['steps']} | {doc['device']}, `{pathlib.Path(doc['_path']).name}` |")
     return "\n".join(lines)
 

@@ -47,8 +47,31 @@ def test_results_file_round_trip_and_readme_block(tmp_path):
     readme.write_text(f"intro\n{results.README_BEGIN}\nold\n{results.README_END}\noutro\n")
     results.rewrite_readme(readme, results.load([out]))
     text = readme.read_text()
-    assert "old" not in text and "| cup_place | dp-ddim16 | 0.900 [0.850, 0.950] |" in text
+    assert "old" not in text and "| cup_place | dp-ddim16 |  | 0.900 [0.850, 0.950] |" in text
     assert text.startswith("intro\n") and text.endswith("outro\n") and "test-device" in text
+
+
+def test_a_cell_names_the_policy_settings_that_differ_from_the_methods_defaults(tmp_path):
+    """Two SECD-D runs that differ in lambda and the latent scale show it in their cells and table rows;
+    the network, the variant and unchanged fields are not repeated there."""
+    from secd_jax import config as config_lib
+    from secd_jax.policies import SECDConfig
+
+    run = _fake_run(tmp_path, [[0.2, 0.9, 0.7]])
+    cfg = json.loads((run / "config.json").read_text())
+    cfg["policy"] = config_lib.to_dict(SECDConfig(variant="A", lambda_clock=0.1, lambda_curve=0.1, latent_scale=0.0))
+    (run / "config.json").write_text(json.dumps(cfg))
+    (run / "data.json").write_text(json.dumps({"demos": "d.hdf5", "episodes": 2500}))
+    cell = results.cell_from_run(run, method="secd-A")
+    assert cell["policy_settings"] == {"lambda_clock": 0.1, "lambda_curve": 0.1, "latent_scale": 0.0}
+    doc = {"name": "x", "device": "dev", "commit": "abc", "cells": [cell], "_path": "x.json"}
+    assert "| secd-A | lambda_clock=0.1, lambda_curve=0.1, latent_scale=0.0, 2500 demos | 0.900" in results.markdown_table([doc])
+    cfg["policy"] = config_lib.to_dict(SECDConfig())
+    (run / "config.json").write_text(json.dumps(cfg))
+    assert results.cell_from_run(run)["policy_settings"] == {}
+    cfg["policy_name"] = "not-a-family"
+    (run / "config.json").write_text(json.dumps(cfg))
+    assert results.cell_from_run(run)["policy_settings"] == {}
 
 
 def test_bad_inputs_are_named(tmp_path, capsys):
