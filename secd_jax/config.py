@@ -184,16 +184,34 @@ def preset(name: str) -> ExperimentConfig:
             eval=EvalConfig(num_episodes=100),
             run=RunConfig(out_dir="runs/quickstart", eval_every=10, checkpoint_every=10, videos=2),
         )
-    if name in ("cup_place", "conveyor_cup"):
-        # The SECD paper's simulation network, optimiser and batch, with the data and schedule that were
-        # measured to work on one H100 (experiments/results/cup_place_gpu_h100.json,
-        # conveyor_cup_gpu_h100.json): 1000 expert demos (at the paper's 200 the policies reached less,
-        # cup_place_gpu_h200.json and the CPU runs in the README), 10k steps with an evaluation of 1000
-        # episodes and a checkpoint every 2500 (every method's best came at 2500-5000 steps and most fell
-        # after it, so the paper's 100k steps with sparse evaluations would report a worse policy).
+    if name == "cup_place":
+        # The SECD paper's simulation network, optimiser and batch, with the recipe that was measured best
+        # on one H100 (experiments/results/cup_place_lambda_gpu_h100.json, 3 seeds: 0.923 +- 0.029):
+        # - 2500 expert demos (1000 reached as much, cup_place_screen_gpu_h100.json; the paper's 200 less,
+        #   cup_place_gpu_h200.json);
+        # - an 8000-step schedule with an evaluation of 1000 episodes and a checkpoint every 1000 steps:
+        #   every SECD-D run peaked at 4000-5000 steps and fell after it as the learning rate went to zero,
+        #   so the best checkpoint is the policy, and the paper's 100k steps would report a worse one;
+        # - lambda_clock = lambda_curve = 0.1, against the paper's 1 (0.932 against 0.898, one seed, same
+        #   data and seed): the alignment targets' own optimum misses set-points by up to 1.5 cm at L = 16
+        #   (experiments/results/diagnostics/alignment_targets_cpu.json);
+        # - latent_scale = 0 at evaluation: the generator at z = 0 (0.923 against 0.905 over the same 3
+        #   trained seeds and episodes, and less of the late fall). It applies to every SECD variant under
+        #   this preset; the native-drifting numbers in cup_place_gpu_h100.json were measured at 1.
+        return ExperimentConfig(
+            task=TaskConfig(name=name, num_demos=2500),
+            policy=SECDConfig(variant="D", lambda_clock=0.1, lambda_curve=0.1, latent_scale=0.0),
+            train=TrainConfig(steps=8000, batch_size=100, steps_per_iter=500),
+            eval=EvalConfig(num_episodes=1000),
+            run=RunConfig(out_dir=f"runs/{name}", eval_every=2, checkpoint_every=2),
+        )
+    if name == "conveyor_cup":
+        # The paper's network, optimiser and batch with the data and schedule measured on one H100
+        # (experiments/results/conveyor_cup_3seeds_gpu_h100.json, SECD-D 3 seeds: 0.975 +- 0.004, best at
+        # step 2500): 1000 expert demos, 5000 steps, 1000 evaluation episodes and a checkpoint every 2500.
         return ExperimentConfig(
             task=TaskConfig(name=name, num_demos=1000),
-            train=TrainConfig(steps=10_000, batch_size=100, steps_per_iter=500),
+            train=TrainConfig(steps=5000, batch_size=100, steps_per_iter=500),
             eval=EvalConfig(num_episodes=1000),
             run=RunConfig(out_dir=f"runs/{name}", eval_every=5, checkpoint_every=5),
         )

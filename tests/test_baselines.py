@@ -247,7 +247,7 @@ def test_selecting_a_method_applies_its_own_training_defaults():
     cfg = config_lib.apply_overrides(config_lib.preset("cup_place"), ["policy_name=onedp"])
     assert cfg.train.lr == 2e-5 and cfg.train.betas == (0.0, 0.999) and cfg.train.weight_decay == 0.0
     assert dict(cfg.train.lr_groups) == {"generator": 1e-6} and registry.train_defaults("onedp") == onedp.TRAIN_DEFAULTS
-    assert cfg.train.steps == 10_000  # the preset's fields the method does not set stay
+    assert cfg.train.steps == 8000  # the preset's fields the method does not set stay
     cfg = config_lib.apply_overrides(config_lib.preset("cup_place"), ["train.lr=3e-5", "policy_name=onedp"])
     assert cfg.train.lr == 3e-5  # the user's value wins, wherever it stands
     assert config_lib.apply_overrides(config_lib.preset("cup_place"), ["policy_name=dp"]).train == config_lib.preset("cup_place").train

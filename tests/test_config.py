@@ -119,14 +119,18 @@ def test_backbone_overrides_have_one_definition():
             config.apply_overrides(cfg, ["policy.sampler2=1"])
 
 
-@pytest.mark.parametrize("name", ["cup_place", "conveyor_cup"])
-def test_paper_size_presets_carry_the_recipe_measured_on_the_gpu(name):
-    """The recipe of experiments/results/{cup_place,conveyor_cup}_gpu_h100.json: 1000 demos, the paper's
-    network and batch, 10k steps, 1000 evaluation episodes every 2500 steps, and a checkpoint at every
-    evaluation (best.npz is then the best evaluated policy: the best came at 2500-5000 steps)."""
-    cfg = config.preset(name)
-    assert cfg.task.num_demos == 1000 and cfg.task.demos is None
-    assert cfg.policy.network.down_dims == (256, 512, 1024) and cfg.train.batch_size == 100
-    assert cfg.train.steps == 10_000 and cfg.train.lr == 1e-4
-    assert cfg.run.eval_every * cfg.train.steps_per_iter == 2500 and cfg.run.checkpoint_every == cfg.run.eval_every
-    assert cfg.eval.num_episodes == 1000
+def test_paper_size_presets_carry_the_recipe_measured_on_the_gpu():
+    """The recipes of experiments/results/cup_place_lambda_gpu_h100.json and
+    conveyor_cup_3seeds_gpu_h100.json: the paper's network and batch, 1000 evaluation episodes, and a
+    checkpoint at every evaluation (best.npz is then the best evaluated policy: the runs peak early)."""
+    cup, conveyor = config.preset("cup_place"), config.preset("conveyor_cup")
+    for cfg in (cup, conveyor):
+        assert cfg.task.demos is None and cfg.train.lr == 1e-4 and cfg.eval.num_episodes == 1000
+        assert cfg.policy.network.down_dims == (256, 512, 1024) and cfg.train.batch_size == 100
+        assert cfg.run.checkpoint_every == cfg.run.eval_every and cfg.policy_name == "secd" and cfg.policy.variant == "D"
+    assert cup.task.num_demos == 2500 and cup.train.steps == 8000
+    assert cup.run.eval_every * cup.train.steps_per_iter == 1000
+    assert (cup.policy.lambda_clock, cup.policy.lambda_curve, cup.policy.latent_scale) == (0.1, 0.1, 0.0)
+    assert conveyor.task.num_demos == 1000 and conveyor.train.steps == 5000
+    assert conveyor.run.eval_every * conveyor.train.steps_per_iter == 2500
+    assert (conveyor.policy.lambda_clock, conveyor.policy.lambda_curve, conveyor.policy.latent_scale) == (1.0, 1.0, 1.0)
