@@ -21,7 +21,8 @@ Each diagnostic is a function that returns a JSON-serialisable dict:
     expert_agreement(env, rollout)          the policy's actions against the scripted expert's labels in
                                             the states the policy visits, per phase (approach, grasp,
                                             carry, release)
-    learning_curves(run_dirs, png)          success vs step per run and seed, Wilson band shaded
+    learning_curves(run_dirs, png[, train_metric])  success vs step per run and seed, Wilson band shaded
+                                            (and a training metric such as drift_scale below it)
     contact_sheets(env, rollout, dir)       PNG contact sheets of the first failing episodes
 
 `main(argv)` (prog "secd diagnose") loads a checkpoint, runs them all and writes DIR/diagnose.json:
@@ -1133,11 +1134,27 @@ def _eval_rows(path: pathlib.Path) -> list[dict]:
     return [rows[s] for s in sorted(rows)]
 
 
-def learning_curves(run_dirs: Sequence[Any], out_png) -> dict[str, Any]:
+def _train_metric(path: pathlib.Path, name: str) -> tuple[list[int], list[list[float]]]:
+    """(steps, per-seed values) of the scalar training metric `name` in a metrics file's train rows."""
+    rows = {}
+    for line in path.read_text().splitlines():
+        line = line.strip()
+        if line:
+            row = json.loads(line)
+            if row.get("kind") == "train" and name in row:
+                rows[int(row["step"])] = np.ravel(np.asarray(row[name], float))  # one value per seed
+    steps = sorted(rows)
+    return steps, [[float(rows[t][s]) for t in steps] for s in range(len(rows[steps[0]]) if steps else 0)]
+
+
+def learning_curves(run_dirs: Sequence[Any], out_png, train_metric: str | None = None) -> dict[str, Any]:
     """Success rate vs training step of every run and seed (metrics.jsonl eval rows), Wilson band shaded.
 
     run_dirs: run directories (each with metrics.jsonl); out_png: the plot (written when any run has an
-    evaluation). Returns the curves: per run and seed the steps, success rates and 95% interval bounds.
+    evaluation). train_metric: also a panel of that scalar training metric of the train rows below
+    the success panel, on the same step axis (e.g. 'drift_scale': the drifting estimator's S, which
+    grows as the candidates of an observation spread apart). Returns the curves: per run and seed the
+    steps, success rates and 95% interval bounds (and `train_metric` {step, value} when asked).
     """
     import matplotlib
 
@@ -1161,19 +1178,29 @@ def learning_curves(run_dirs: Sequence[Any], out_png) -> dict[str, Any]:
                           "ci95_low": [p[1]["success_ci95"][0] for p in pts],
                           "ci95_high": [p[1]["success_ci95"][1] for p in pts],
                           "episodes": [p[1].get("episodes") for p in pts]})
+        if train_metric is not None:
+            steps, values = _train_metric(metrics, train_metric)
+            for s, seed in enumerate(seeds):
+                seed["train_metric"] = {"step": steps, "value": values[s] if s < len(values) else []}
         runs.append({"run": str(rd), "evaluations": len(rows), "seeds": seeds})
-    out = {"png": None, "runs": runs}
+    out = {"png": None, "runs": runs, "train_metric": train_metric}
     if any(s["step"] for r in runs for s in r["seeds"]):
-        fig, ax = plt.subplots(figsize=(6, 4), dpi=120)
+        panels = 1 if train_metric is None else 2
+        fig, axes = plt.subplots(panels, 1, figsize=(6, 4 * panels), dpi=120, sharex=True, squeeze=False)
+        ax = axes[0, 0]
         for r in runs:
             for s in r["seeds"]:
                 label = f"{pathlib.Path(r['run']).name} seed {s['seed']}"
                 line, = ax.plot(s["step"], s["success_rate"], marker="o", ms=3, lw=1.2, label=label)
                 ax.fill_between(s["step"], s["ci95_low"], s["ci95_high"], color=line.get_color(), alpha=0.2, lw=0)
-        ax.set_xlabel("optimiser step")
+                if train_metric is not None and s["train_metric"]["step"]:
+                    axes[1, 0].plot(s["train_metric"]["step"], s["train_metric"]["value"], lw=1.2, color=line.get_color())
         ax.set_ylabel("closed-loop success (95% Wilson band)")
         ax.set_ylim(-0.02, 1.02)
         ax.legend(fontsize=7, loc="best")
+        if train_metric is not None:
+            axes[1, 0].set_ylabel(f"{train_metric} (training batches)")
+        axes[-1, 0].set_xlabel("optimiser step")
         fig.tight_layout()
         out_png = pathlib.Path(out_png)
         out_png.parent.mkdir(parents=True, exist_ok=True)

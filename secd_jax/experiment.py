@@ -272,16 +272,22 @@ EVAL_ONLY_PREFIXES = ("eval.", "task.env.")
 
 
 def eval_config(cfg: config_lib.ExperimentConfig, overrides) -> config_lib.ExperimentConfig:
-    """A trained run's config with evaluation-only `overrides` ('eval.*', 'task.env.*') applied.
+    """A trained run's config with evaluation-only `overrides` ('eval.*', 'task.env.*', and the policy
+    config's INFERENCE_ONLY fields such as 'policy.latent_scale') applied.
 
     Refuses any other setting (it would change what was trained) and any env setting that changes the
     observation fields the policy reads, their sizes, or the action size: the checkpoint's network and
     normalisers are shaped by those. The check builds both envs and compares their specs.
     """
     overrides = list(overrides)
-    bad = [o for o in overrides if not config_lib.parse_override(o)[0].startswith(EVAL_ONLY_PREFIXES)]
+    # A policy's inference-only fields (its config class's INFERENCE_ONLY, e.g. SECD's latent_scale)
+    # change how the trained network is sampled, not what was trained.
+    inference = tuple(f"policy.{f}" for f in getattr(type(cfg.policy), "INFERENCE_ONLY", ()))
+    bad = [o for o in overrides
+           if not (config_lib.parse_override(o)[0].startswith(EVAL_ONLY_PREFIXES) or config_lib.parse_override(o)[0] in inference)]
     if bad:
-        raise ValueError(f"only eval.* and task.env.* settings can change for a trained checkpoint; got {bad}")
+        also = f" and the policy's inference-only {', '.join(inference)}" if inference else ""
+        raise ValueError(f"only eval.* and task.env.* settings{also} can change for a trained checkpoint; got {bad}")
     new = config_lib.apply_overrides(cfg, overrides)
     check_eval_fits(new)  # a delay (or a latency) too long for the chunk is refused before any env is built
     if new.task.env == cfg.task.env:

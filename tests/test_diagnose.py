@@ -282,9 +282,31 @@ def test_learning_curves_from_metrics_file(tmp_path):
     assert s1["step"] == [10, 20, 30] and s1["success_rate"] == [0.2, 0.6, 0.8]
     assert s1["ci95_low"][1] == pytest.approx(wilson_interval(12, 20)[0])
     assert "no metrics.jsonl" in out["runs"][1]["error"]
+    assert "train_metric" not in s1 and out["train_metric"] is None
     # nothing to plot: no PNG
     empty = diagnose.learning_curves([tmp_path / "missing"], tmp_path / "none.png")
     assert empty["png"] is None and not (tmp_path / "none.png").exists()
+
+
+def test_learning_curves_with_a_training_metric_panel(tmp_path):
+    """train_metric='drift_scale' adds each seed's training-row values (one per seed per row) on the same
+    steps; a run that logged no such metric gets an empty series, not an error."""
+    run = tmp_path / "run"
+    run.mkdir()
+    rows = [{"kind": "train", "step": 10, "drift_scale": [0.2, 0.3], "loss": [1.0, 1.0]}, _eval_row(10, [0.1, 0.2]),
+            {"kind": "train", "step": 20, "drift_scale": [0.4, 0.6], "loss": [1.0, 1.0]}, _eval_row(20, [0.3, 0.4])]
+    (run / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "metrics.jsonl").write_text(json.dumps(_eval_row(10, [0.5])) + "\n")
+    png = tmp_path / "curves.png"
+    out = diagnose.learning_curves([run, other], png, train_metric="drift_scale")
+    json.dumps(out)
+    assert out["train_metric"] == "drift_scale" and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    seeds = out["runs"][0]["seeds"]
+    assert seeds[0]["train_metric"] == {"step": [10, 20], "value": [0.2, 0.4]}
+    assert seeds[1]["train_metric"] == {"step": [10, 20], "value": [0.3, 0.6]}
+    assert out["runs"][1]["seeds"][0]["train_metric"] == {"step": [], "value": []}
 
 
 # ---------------------------------------------------------------------------------- contact sheets

@@ -143,3 +143,19 @@ def test_a_setting_added_after_a_run_was_saved_counts_as_its_default():
     assert experiment.resume_differences(saved, config_lib.to_dict(changed)) == ["policy.affinity_floor"]
     other_task = config_lib.to_dict(config_lib.preset("conveyor_cup"))
     assert "task.name" in experiment.resume_differences(saved, other_task)
+
+
+def test_eval_config_lets_a_checkpoint_be_sampled_at_another_latent_scale_only():
+    """`secd eval --policy.latent_scale=0` evaluates a trained SECD checkpoint at z = 0: an inference-only
+    field (SECDConfig.INFERENCE_ONLY). Other policy fields, and the field on a family without it, stay refused."""
+    from secd_jax import config as config_lib, experiment
+
+    cfg = config_lib.preset("cup_place")
+    new = experiment.eval_config(cfg, ["policy.latent_scale=1.0", "eval.num_episodes=10"])
+    assert new.policy.latent_scale == 1.0 and cfg.policy.latent_scale == 0.0 and new.eval.num_episodes == 10
+    assert new.train == cfg.train and new.policy.lambda_clock == cfg.policy.lambda_clock
+    with pytest.raises(ValueError, match=r"inference-only policy\.latent_scale can change .*policy\.lambda_clock=1"):
+        experiment.eval_config(cfg, ["policy.lambda_clock=1.0"])
+    dp = config_lib.apply_overrides(cfg, ["policy_name=dp"])
+    with pytest.raises(ValueError, match=r"only eval\.\* and task\.env\.\* settings can change .*latent_scale"):
+        experiment.eval_config(dp, ["policy.latent_scale=0"])

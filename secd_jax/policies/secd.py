@@ -15,7 +15,7 @@ from ONE network evaluation. Training draws K candidates per observation in one 
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Mapping
+from typing import Any, ClassVar, Mapping
 
 import jax
 import jax.numpy as jnp
@@ -82,6 +82,9 @@ class SECDConfig(BackboneFields):
     positive_temperature: float = 1.0
     positive_space: str = "obs"
     latent_scale: float = 1.0
+
+    # Fields that only change how a trained network is sampled: `secd eval` may set them on a checkpoint.
+    INFERENCE_ONLY: ClassVar[tuple[str, ...]] = ("latent_scale",)
 
     def __post_init__(self):
         if self.curve_head_init not in ("zero", "default"):
