@@ -195,9 +195,10 @@ def preset(name: str) -> ExperimentConfig:
         # - lambda_clock = lambda_curve = 0.1, against the paper's 1 (0.932 against 0.898, one seed, same
         #   data and seed): the alignment targets' own optimum misses set-points by up to 1.5 cm at L = 16
         #   (experiments/results/diagnostics/alignment_targets_cpu.json);
-        # - latent_scale = 0 at evaluation: the generator at z = 0 (0.923 against 0.905 over the same 3
-        #   trained seeds and episodes, and less of the late fall). It applies to every SECD variant under
-        #   this preset; the native-drifting numbers in cup_place_gpu_h100.json were measured at 1.
+        # - latent_scale = 0 at evaluation: the generator at z = 0 (0.923 against 0.905, 3 seeds each, two
+        #   trainings with the same seeds; less of the late fall; see the README). It applies to every
+        #   SECD variant under this preset; the native-drifting numbers in cup_place_gpu_h100.json were
+        #   measured at 1.
         return ExperimentConfig(
             task=TaskConfig(name=name, num_demos=2500),
             policy=SECDConfig(variant="D", lambda_clock=0.1, lambda_curve=0.1, latent_scale=0.0),
