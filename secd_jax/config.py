@@ -197,8 +197,8 @@ def preset(name: str) -> ExperimentConfig:
         #   (experiments/results/diagnostics/alignment_targets_cpu.json);
         # - latent_scale = 0 at evaluation: the generator at z = 0 (0.923 against 0.905, 3 seeds each, two
         #   trainings with the same seeds; less of the late fall; see the README). It applies to every
-        #   SECD variant under this preset; the native-drifting numbers in cup_place_gpu_h100.json were
-        #   measured at 1.
+        #   SECD variant under this preset (and lambda_curve to B); the native-drifting numbers in
+        #   cup_place_gpu_h100.json were measured at 1.
         return ExperimentConfig(
             task=TaskConfig(name=name, num_demos=2500),
             policy=SECDConfig(variant="D", lambda_clock=0.1, lambda_curve=0.1, latent_scale=0.0),

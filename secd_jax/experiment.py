@@ -283,8 +283,8 @@ def eval_config(cfg: config_lib.ExperimentConfig, overrides) -> config_lib.Exper
     # A policy's inference-only fields (its config class's INFERENCE_ONLY, e.g. SECD's latent_scale)
     # change how the trained network is sampled, not what was trained.
     inference = tuple(f"policy.{f}" for f in getattr(type(cfg.policy), "INFERENCE_ONLY", ()))
-    bad = [o for o in overrides
-           if not (config_lib.parse_override(o)[0].startswith(EVAL_ONLY_PREFIXES) or config_lib.parse_override(o)[0] in inference)]
+    keys = [config_lib.parse_override(o)[0] for o in overrides]
+    bad = [o for o, k in zip(overrides, keys) if not (k.startswith(EVAL_ONLY_PREFIXES) or k in inference)]
     if bad:
         also = f" and the policy's inference-only {', '.join(inference)}" if inference else ""
         raise ValueError(f"only eval.* and task.env.* settings{also} can change for a trained checkpoint; got {bad}")
