@@ -372,7 +372,7 @@ def cell_config(spec: GridSpec, cell: Cell):
     from secd_jax import config as config_lib
 
     try:
-        cfg = config_lib.apply_overrides(config_lib.preset(spec.preset), cell.overrides)
+        cfg = config_lib.from_preset(spec.preset, cell.overrides)
     except (ValueError, TypeError) as exc:
         raise ValueError(f"grid {spec.name!r} cell {cell.id!r}: {exc}") from None
     if _family(cell.method) != cfg.policy_name:

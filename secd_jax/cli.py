@@ -60,7 +60,7 @@ def cmd_train(argv: list[str]) -> int:
     p = argparse.ArgumentParser(prog="secd train", description="Train and evaluate a policy (see secd_jax.experiment).")
     p.add_argument("--preset", default="quickstart", help="quickstart (default), cup_place, conveyor_cup, robomimic_lift|can|square|transport (with task.demos=PATH.hdf5)")
     args, rest = p.parse_known_args(argv)
-    cfg = config_lib.apply_overrides(config_lib.preset(args.preset), _split_overrides(rest))
+    cfg = config_lib.from_preset(args.preset, _split_overrides(rest))
     if args.preset == "quickstart" and cfg.task == config_lib.preset("quickstart").task:  # said only when true
         experiment.log("quickstart: Cup Place with the cup and coaster start regions narrowed to 2 x 2 cm, a CPU-sized "
                        "SECD-D; the full task is --preset cup_place (paper size, for a GPU)")

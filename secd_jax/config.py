@@ -185,23 +185,28 @@ def preset(name: str) -> ExperimentConfig:
             run=RunConfig(out_dir="runs/quickstart", eval_every=10, checkpoint_every=10, videos=2),
         )
     if name == "cup_place":
-        # The SECD paper's simulation network, optimiser and batch, with the recipe that was measured best
-        # on one H100 (experiments/results/cup_place_lambda_gpu_h100.json, 3 seeds: 0.923 +- 0.029):
+        # The SECD paper's simulation network, optimiser and batch, with the recipe measured best on one
+        # H200 (experiments/results/cup_place_3seeds_gpu_h200.json, SECD-D 3 seeds: best 0.998 +- 0.002,
+        # final-five mean 0.991):
+        # - curve_head_init = 'default' (PyTorch's Linear init) instead of the paper's zero init. With a
+        #   zero curve head every latent starts at the same chunk, the K candidates are collapsed, and a
+        #   collapsed state is absorbing for the estimator with one positive (see the README's notes on
+        #   the method): the same recipe with the zero head reached 0.923 +- 0.029
+        #   (cup_place_lambda_gpu_h100.json) and fell after 4000-5000 steps; with the default init it
+        #   holds 0.99-1.00 from step 4000 to the end (cup_place_screen2_gpu_h200.json: 1.000, one seed);
         # - 2500 expert demos (1000 reached as much, cup_place_screen_gpu_h100.json; the paper's 200 less,
         #   cup_place_gpu_h200.json);
-        # - an 8000-step schedule with an evaluation of 1000 episodes and a checkpoint every 1000 steps:
-        #   every SECD-D run peaked at 4000-5000 steps and fell after it as the learning rate went to zero,
-        #   so the best checkpoint is the policy, and the paper's 100k steps would report a worse one;
-        # - lambda_clock = lambda_curve = 0.1, against the paper's 1 (0.932 against 0.898, one seed, same
-        #   data and seed): the alignment targets' own optimum misses set-points by up to 1.5 cm at L = 16
-        #   (experiments/results/diagnostics/alignment_targets_cpu.json);
-        # - latent_scale = 0 at evaluation: the generator at z = 0 (0.923 against 0.905, 3 seeds each, two
-        #   trainings with the same seeds; less of the late fall; see the README). It applies to every
-        #   SECD variant under this preset (and lambda_curve to B); the native-drifting numbers in
-        #   cup_place_gpu_h100.json were measured at 1.
+        # - an 8000-step schedule with an evaluation of 1000 episodes and a checkpoint every 1000 steps;
+        # - lambda_clock = lambda_curve = 0.1 against the paper's 1, and latent_scale = 0 at evaluation:
+        #   both were chosen with the zero head (0.932 against 0.898 and 0.923 against 0.905,
+        #   cup_place_screen_gpu_h100.json and cup_place_lambda_gpu_h100.json) and kept, so the recipe
+        #   stays the one measured; with the default head their effect is not measured. They apply to
+        #   every SECD variant under this preset (and lambda_curve to B).
+        # Other methods get their own recipe on this preset from PRESET_METHOD_RECIPES.
         return ExperimentConfig(
             task=TaskConfig(name=name, num_demos=2500),
-            policy=SECDConfig(variant="D", lambda_clock=0.1, lambda_curve=0.1, latent_scale=0.0),
+            policy=SECDConfig(variant="D", lambda_clock=0.1, lambda_curve=0.1, latent_scale=0.0,
+                              curve_head_init="default"),
             train=TrainConfig(steps=8000, batch_size=100, steps_per_iter=500),
             eval=EvalConfig(num_episodes=1000),
             run=RunConfig(out_dir=f"runs/{name}", eval_every=2, checkpoint_every=2),
@@ -237,6 +242,29 @@ def preset(name: str) -> ExperimentConfig:
 
 
 ROBOMIMIC_PRESETS = ("robomimic_lift", "robomimic_can", "robomimic_square", "robomimic_transport")
+
+# A preset's recipe for a method other than its own family: overrides applied by `from_preset` when the
+# preset is used with that family (`policy_name=...`), before the user's own overrides (which win).
+# cup_place + dp: DP trains slower than SECD on this data (0.26 / 0.61 / 0.76 / 0.85 at 2500 / 5000 /
+# 7500 / 10000 steps); 25000 steps reached 0.995 +- 0.001 on 3 seeds
+# (experiments/results/cup_place_3seeds_gpu_h200.json), evaluated and checkpointed every 2500 steps.
+PRESET_METHOD_RECIPES: dict[str, dict[str, tuple[str, ...]]] = {
+    "cup_place": {"dp": ("train.steps=25000", "run.eval_every=5", "run.checkpoint_every=5")},
+}
+
+
+def from_preset(name: str, overrides: Sequence[str] = ()) -> ExperimentConfig:
+    """`preset(name)` with `overrides` applied (`apply_overrides`), after the preset's own recipe for the
+    method the overrides select (PRESET_METHOD_RECIPES; the last `policy_name=` decides, else the preset's
+    family). The CLI and the experiment grids build every config through here."""
+    base = preset(name)
+    family = base.policy_name
+    for item in overrides:
+        key, value = parse_override(item, "override")
+        if key == "policy_name":
+            family = value
+    recipe = PRESET_METHOD_RECIPES.get(name, {}).get(family, ())
+    return apply_overrides(base, list(recipe) + list(overrides))
 
 
 def to_dict(cfg: Any) -> Any:

@@ -134,3 +134,23 @@ def test_paper_size_presets_carry_the_recipe_measured_on_the_gpu():
     assert conveyor.task.num_demos == 1000 and conveyor.train.steps == 5000
     assert conveyor.run.eval_every * conveyor.train.steps_per_iter == 2500
     assert (conveyor.policy.lambda_clock, conveyor.policy.lambda_curve, conveyor.policy.latent_scale) == (1.0, 1.0, 1.0)
+    # cup_place_3seeds_gpu_h200.json: the default-initialised curve head (0.998 against 0.923 with the zero
+    # head); conveyor_cup's 0.975 was measured with the paper's zero head and keeps it.
+    assert cup.policy.curve_head_init == "default" and conveyor.policy.curve_head_init == "zero"
+
+
+def test_a_preset_gives_another_method_its_own_recipe_and_the_user_still_wins():
+    """DP on cup_place trains 25000 steps (cup_place_3seeds_gpu_h200.json: 0.995 there, 0.76 at the
+    SECD recipe's 8000), evaluated every 2500; `train.steps=` from the user overrides it, and neither the
+    preset's own family nor another preset picks the recipe up."""
+    dp = config.from_preset("cup_place", ["policy_name=dp"])
+    assert dp.policy_name == "dp" and dp.train.steps == 25000
+    assert dp.run.eval_every * dp.train.steps_per_iter == 2500 == dp.run.checkpoint_every * dp.train.steps_per_iter
+    assert config.from_preset("cup_place", ["policy_name=dp", "train.steps=300"]).train.steps == 300
+    assert config.from_preset("cup_place", ["train.steps=300", "policy_name=dp"]).train.steps == 300
+    assert config.from_preset("cup_place", ["policy_name=dp", "policy_name=secd"]).train.steps == 8000
+    assert config.from_preset("cup_place", []) == config.preset("cup_place")
+    assert config.from_preset("quickstart", ["policy_name=dp"]).train.steps == config.preset("quickstart").train.steps
+    assert config.from_preset("conveyor_cup", ["policy_name=dp"]).train.steps == 5000
+    with pytest.raises(ValueError, match="key=value"):
+        config.from_preset("cup_place", ["policy_name"])

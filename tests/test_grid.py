@@ -61,6 +61,21 @@ def test_the_presets_own_family_keeps_its_preset_settings():
     assert cfgs["secd-B"].policy.variant == "B" and cfgs["secd-B"].policy.num_candidates == 8  # quickstart's K
 
 
+def test_a_cell_gets_its_presets_recipe_for_its_method_as_the_cli_does():
+    """`--preset cup_place --policy dp` trains DP's 25000 steps (config.PRESET_METHOD_RECIPES); a grid
+    cell of the same preset and method must build the same config, and the spec's own steps still win."""
+    from secd_jax import config as config_lib
+
+    spec = grid.GridSpec.from_dict({"name": "r", "preset": "cup_place", "axes": {"method": ["secd-D", "dp-ddim16"]},
+                                    "out_dir": "/tmp/unused", "base": ["task.demos=/tmp/unused.hdf5"]})
+    cfgs = {c.method: grid.cell_config(spec, c) for c in spec.cells()}
+    assert cfgs["dp-ddim16"].train.steps == config_lib.from_preset("cup_place", ["policy_name=dp"]).train.steps == 25000
+    assert cfgs["secd-D"].train.steps == 8000 and cfgs["secd-D"].policy.curve_head_init == "default"
+    spec = grid.GridSpec.from_dict({"name": "r", "preset": "cup_place", "axes": {"method": ["dp-ddim16"]},
+                                    "out_dir": "/tmp/unused", "base": ["task.demos=/tmp/unused.hdf5", "train.steps=40"]})
+    assert grid.cell_config(spec, spec.cells()[0]).train.steps == 40
+
+
 @pytest.mark.parametrize("changes,match", [
     ({"axes": {"method": ["secd-D"], "lr": {"a": ["train.no_such_field=1"]}}}, r"cell 'secd-D__a'.*'train\.no_such_field'"),
     ({"base": ["policy.nope.x=1"]}, r"'policy\.nope\.x'"),

@@ -110,6 +110,23 @@ def test_latent_scale_scales_the_sampled_latent_only(policies, params):
     np.testing.assert_allclose(zero.loss(p, batch, k1)[0], policies["D"].loss(p, batch, k1)[0], rtol=1e-6)
 
 
+def test_a_zero_curve_head_starts_every_latent_at_the_same_chunk_and_the_default_init_does_not():
+    """The paper's zero-initialised curve head gives all K candidates of an observation the same initial
+    chunk (zero spread, so the drifting field starts collapsed); curve_head_init='default' spreads them
+    from the first step. At paper size on Cup Place that was 0.923 against 0.998
+    (experiments/results/cup_place_3seeds_gpu_h200.json). The clock head stays zero (uniform clock)."""
+    obs, z = _batch()["obs"], jax.random.normal(jax.random.PRNGKey(5), (4, 3, 16, 3))
+    spreads = {}
+    for init in ("zero", "default"):
+        pol = _policy("D", curve_head_init=init)
+        p = pol.init(jax.random.PRNGKey(0))
+        out = _generate(pol)(p, obs, z)
+        spreads[init] = float(jnp.std(out["actions"], axis=1).mean())  # across the K candidates
+        np.testing.assert_allclose(out["phi"], jnp.broadcast_to(clock.uniform_nodes(16), (4, 3, 16)), atol=1e-6)
+        assert not np.any(np.asarray(p["heads"]["clock"]["w"]))
+    assert spreads["zero"] == 0.0 and spreads["default"] > 1e-2, spreads
+
+
 def test_l_not_equal_h_resamples_the_curve():
     pol = secd.make(SECDConfig(variant="D", num_knots=6, num_candidates=2, network=TINY), OBS, 3)
     p = pol.init(jax.random.PRNGKey(0))
