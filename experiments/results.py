@@ -111,8 +111,13 @@ def policy_settings(cfg: dict) -> dict[str, Any]:
         default = config_lib.to_dict(registry.default_config(cfg["policy_name"]))
     except (KeyError, ValueError):
         return {}
+    unused: tuple[str, ...] = ()
+    try:  # fields the method's variant never reads (SECDConfig.unused_fields): not its settings
+        unused = config_lib.from_dict(cfg["policy"]).unused_fields()
+    except (AttributeError, KeyError, TypeError, ValueError):
+        pass
     return {k: v for k, v in cfg["policy"].items()
-            if k not in _SETTINGS_SHOWN_ELSEWHERE and k in default and v != default[k]}
+            if k not in _SETTINGS_SHOWN_ELSEWHERE and k not in unused and k in default and v != default[k]}
 
 
 def _settings_text(cell: dict) -> str:

@@ -53,19 +53,27 @@ def test_results_file_round_trip_and_readme_block(tmp_path):
 
 def test_a_cell_names_the_policy_settings_that_differ_from_the_methods_defaults(tmp_path):
     """Two SECD-D runs that differ in lambda and the latent scale show it in their cells and table rows;
-    the network, the variant and unchanged fields are not repeated there."""
+    the network, the variant and unchanged fields are not repeated there, and neither are the fields the
+    variant never reads (a native-drifting or C cell under the cup_place preset has lambda 0.1 in its
+    config but trains without alignment losses; the tables used to list it)."""
     from secd_jax import config as config_lib
     from secd_jax.policies import SECDConfig
 
     run = _fake_run(tmp_path, [[0.2, 0.9, 0.7]])
     cfg = json.loads((run / "config.json").read_text())
-    cfg["policy"] = config_lib.to_dict(SECDConfig(variant="A", lambda_clock=0.1, lambda_curve=0.1, latent_scale=0.0))
+    cfg["policy"] = config_lib.to_dict(SECDConfig(variant="D", lambda_clock=0.1, lambda_curve=0.1, latent_scale=0.0))
     (run / "config.json").write_text(json.dumps(cfg))
     (run / "data.json").write_text(json.dumps({"demos": "d.hdf5", "episodes": 2500}))
-    cell = results.cell_from_run(run, method="secd-A")
+    cell = results.cell_from_run(run, method="secd-D")
     assert cell["policy_settings"] == {"lambda_clock": 0.1, "lambda_curve": 0.1, "latent_scale": 0.0}
     doc = {"name": "x", "device": "dev", "commit": "abc", "cells": [cell], "_path": "x.json"}
-    assert "| secd-A | lambda_clock=0.1, lambda_curve=0.1, latent_scale=0.0, 2500 demos | 0.900" in results.markdown_table([doc])
+    assert "| secd-D | lambda_clock=0.1, lambda_curve=0.1, latent_scale=0.0, 2500 demos | 0.900" in results.markdown_table([doc])
+    for variant, shown in (("A", {"latent_scale": 0.0}), ("B", {"lambda_curve": 0.1, "latent_scale": 0.0, "curve_head_init": "default"}),
+                           ("C", {"latent_scale": 0.0, "curve_head_init": "default"})):
+        cfg["policy"] = config_lib.to_dict(SECDConfig(variant=variant, lambda_clock=0.1, lambda_curve=0.1, latent_scale=0.0,
+                                                      curve_head_init="default"))
+        (run / "config.json").write_text(json.dumps(cfg))
+        assert results.cell_from_run(run)["policy_settings"] == shown, variant
     cfg["policy"] = config_lib.to_dict(SECDConfig())
     (run / "config.json").write_text(json.dumps(cfg))
     assert results.cell_from_run(run)["policy_settings"] == {}

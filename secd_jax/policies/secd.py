@@ -131,6 +131,12 @@ class SECDConfig(BackboneFields):
     def uses_heads(self) -> bool:
         return self.variant != "A"
 
+    def unused_fields(self) -> tuple[str, ...]:
+        """The fields this variant's training and sampling never read (A has no heads, clock or alignment;
+        B no clock; C no alignment losses), so a results table does not list them as its settings."""
+        return {"A": ("eps", "eta", "lambda_clock", "lambda_curve", "num_knots", "num_curve_samples", "curve_head_init"),
+                "B": ("lambda_clock",), "C": ("eta", "lambda_clock", "lambda_curve", "num_curve_samples"), "D": ()}[self.variant]
+
     @property
     def effective_lambdas(self) -> tuple[float, float]:
         """(lambda_clock, lambda_curve) actually used by this variant."""
