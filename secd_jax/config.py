@@ -176,10 +176,13 @@ def preset(name: str) -> ExperimentConfig:
         # 3000 steps: with the demos' expert noise at 0.3 (the default, envs.demos.DEMO_NOISE) the
         # 5000-step job was at 0.93 after 1000 steps and ended at 0.90
         # (experiments/results/diagnostics/quickstart_demo_noise_cpu.json).
+        # curve_head_init 'default' as the cup_place preset: the step-3000 policy scored 0.978 against
+        # 0.902 with the paper's zero head on the same 500 fresh episodes
+        # (experiments/results/diagnostics/quickstart_curve_head_init_cpu.json).
         return ExperimentConfig(
             task=TaskConfig(name="cup_place", num_demos=64,
                             env=(("coaster_region", (0.15, 0.17, -0.01, 0.01)), ("cup_region", (-0.09, -0.07, -0.01, 0.01)))),
-            policy=SECDConfig(variant="D", num_candidates=8, network=small_net),
+            policy=SECDConfig(variant="D", num_candidates=8, network=small_net, curve_head_init="default"),
             train=TrainConfig(steps=3000, batch_size=32, steps_per_iter=100, lr=3e-3, warmup=100),
             eval=EvalConfig(num_episodes=100),
             run=RunConfig(out_dir="runs/quickstart", eval_every=10, checkpoint_every=10, videos=2),
