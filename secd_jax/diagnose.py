@@ -10,6 +10,8 @@ Each diagnostic is a function that returns a JSON-serialisable dict:
                                             state: determinism and action scaling
     demo_multimodality(store)               the spread of action chunks among nearest-neighbour observations
                                             of other demos, and how often it splits into two modes
+    positive_neighbours(store)              how alike the chunks of batch and dataset neighbours are to an
+                                            observation's own (SECD's neighbour positives)
     alignment_targets(store, norm, cfg)     how far the optimum of SECD's clock and curve losses decodes
                                             from the demonstration chunks (corners the L knots cut)
     placement_margin(env, path)             how far from the goal the demonstrations leave the cup, against
@@ -771,6 +773,62 @@ def _chunks(actions: np.ndarray, episode_ends: np.ndarray, horizon: int) -> tupl
     return actions[np.minimum(idx, ends[episode][:, None] - 1)], episode
 
 
+def _standardised_frames(store, horizon: int, action_min_range: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Every frame's observation (fields concatenated, each dimension divided by its standard deviation)
+    `[N, F]`, its H-step action chunk in min-max normalised units ([-1, 1], range floor
+    `action_min_range`) flattened `[N, H*Da]`, and its episode index `[N]`."""
+    obs = np.concatenate([np.asarray(store.obs[k], np.float64).reshape(len(store.actions), -1) for k in store.obs_keys], -1)
+    obs = obs / (obs.std(0) + 1e-6)
+    act = np.asarray(store.actions, np.float64)
+    lo, hi = act.min(0), act.max(0)
+    half = np.maximum(hi - lo, action_min_range) / 2
+    act = (act - (lo + hi) / 2) / half
+    chunks, episode = _chunks(act, np.asarray(store.episode_ends), horizon)
+    return obs, chunks.reshape(len(act), -1), episode
+
+
+def positive_neighbours(store, *, batch_size: int = 100, num_positives: int = 4, horizon: int = 16, anchors: int = 1000,
+                        seed: int = 0, action_min_range: float = 0.05) -> dict[str, Any]:
+    """How alike the chunks of an observation's neighbour positives are to its own chunk, for neighbours
+    found in a training batch (`SECDConfig.positives='neighbors'`, `losses.neighbor_positives`) and in
+    the whole training set (the nearest frames of other episodes), against random frames.
+
+    store: an `EpisodeStore` as for `demo_multimodality`, in its spaces (standardised observations,
+    min-max normalised chunks). Per anchor frame: a uniform batch of `batch_size` - 1 other frames (as
+    the trainer draws), its `num_positives` - 1 nearest frames in that batch, the as many nearest
+    frames of other episodes in the store, and as many random frames. For each source, the medians over
+    anchors of the neighbours' mean observation distance and of the RMS difference (normalised action
+    units) between the anchor's chunk and each neighbour's chunk. Positives whose chunk difference is
+    near the random frames' are other situations, not other ways of acting in this one.
+    """
+    if num_positives < 2:
+        raise ValueError(f"num_positives must be >= 2 (the paired chunk plus neighbours); got {num_positives}")
+    obs, chunks, episode = _standardised_frames(store, horizon, action_min_range)
+    n, k = len(chunks), num_positives - 1
+    if not k < batch_size <= n:
+        raise ValueError(f"batch_size must lie in ({k}, {n}] (the store's frames); got {batch_size}")
+    rng = np.random.default_rng(seed)
+    picks = rng.choice(n, size=min(anchors, n), replace=False)
+    rows = {"batch": ([], []), "dataset": ([], []), "random": ([], [])}
+
+    def record(source, i, idx):
+        rows[source][0].append(float(np.linalg.norm(obs[idx] - obs[i], axis=-1).mean()))
+        rows[source][1].append(float(np.sqrt(np.mean((chunks[idx] - chunks[i]) ** 2))))
+
+    for i in picks:
+        others = rng.choice(n - 1, size=batch_size - 1, replace=False)
+        others = others + (others >= i)  # any frame but the anchor itself
+        d = np.linalg.norm(obs[others] - obs[i], axis=-1)
+        record("batch", i, others[np.argsort(d)[:k]])
+        d = np.linalg.norm(obs - obs[i], axis=-1)
+        d[episode == episode[i]] = np.inf
+        record("dataset", i, np.argpartition(d, k)[:k])
+        record("random", i, others[:k])
+    return _py({"anchors": len(picks), "batch_size": batch_size, "num_positives": num_positives, "horizon": horizon,
+                **{src: {"obs_distance_median": float(np.median(a)), "chunk_rms_difference_median": float(np.median(b))}
+                   for src, (a, b) in rows.items()}})
+
+
 def demo_multimodality(store, *, horizon: int = 16, neighbours: int = 8, anchors: int = 2000, seed: int = 0,
                        split_ratio: float = 0.8, min_share: float = 0.25, action_min_range: float = 0.05) -> dict[str, Any]:
     """Are the demonstrations multimodal: do nearby observations of different demos get different chunks?
@@ -789,17 +847,10 @@ def demo_multimodality(store, *, horizon: int = 16, neighbours: int = 8, anchors
       obs_distance: the neighbours' mean distance (standardised units), how local the comparison is.
     A unimodal expert gives small spreads and split fractions near 0.
     """
-    obs = np.concatenate([np.asarray(store.obs[k], np.float64).reshape(len(store.actions), -1) for k in store.obs_keys], -1)
-    obs = obs / (obs.std(0) + 1e-6)
-    act = np.asarray(store.actions, np.float64)
-    lo, hi = act.min(0), act.max(0)
-    half = np.maximum(hi - lo, action_min_range) / 2
-    act = (act - (lo + hi) / 2) / half
+    obs, chunks, episode = _standardised_frames(store, horizon, action_min_range)
     ends = np.asarray(store.episode_ends)
-    chunks, episode = _chunks(act, ends, horizon)
-    chunks = chunks.reshape(len(act), -1)  # [N, H*Da]
     rng = np.random.default_rng(seed)
-    picks = rng.choice(len(act), size=min(anchors, len(act)), replace=False)
+    picks = rng.choice(len(chunks), size=min(anchors, len(chunks)), replace=False)
     spreads, splits, dists = [], [], []
     for i in picks:
         d = np.linalg.norm(obs - obs[i], axis=-1)
@@ -1361,6 +1412,12 @@ def _summary_lines(report: Mapping[str, Any]) -> list[str]:
         if mm:
             lines.append(f"demo multimodality: chunk spread among {mm['neighbours']} neighbours {mm['spread']['p50']:.3f} "
                          f"(median, normalised units); {mm['split_fraction']:.1%} of neighbourhoods split in two")
+        pn = report.get("positive_neighbours")
+        if pn:
+            lines.append(f"neighbour positives (P = {pn['num_positives']}): their chunks differ from the anchor's by "
+                         f"{pn['batch']['chunk_rms_difference_median']:.3f} (median RMS, normalised units) in batches of "
+                         f"{pn['batch_size']}, {pn['dataset']['chunk_rms_difference_median']:.3f} for the nearest frames of "
+                         f"the whole set, {pn['random']['chunk_rms_difference_median']:.3f} for random frames")
         at = report.get("alignment_targets")
         if at and "skipped" not in at:
             def _p90(run):
@@ -1475,6 +1532,10 @@ def main(argv: list[str] | None = None) -> int:
             report["open_loop_error"] = {"error": f"the policy's fields cannot be read from {demos_path}: {exc}"}
         else:
             report["demo_multimodality"] = demo_multimodality(store, horizon=prep.policy.horizon)
+            if getattr(cfg.policy, "positives", "paired") == "neighbors" and cfg.policy.num_positives > 1:
+                report["positive_neighbours"] = positive_neighbours(
+                    store, batch_size=min(cfg.train.batch_size, len(store.actions)), num_positives=cfg.policy.num_positives,
+                    horizon=prep.policy.horizon)
             if any(getattr(cfg.policy, "effective_lambdas", (0.0, 0.0))):
                 report["alignment_targets"] = alignment_targets(store, prep.normalizers["action"], cfg.policy)
             else:

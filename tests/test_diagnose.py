@@ -222,6 +222,26 @@ def test_demo_multimodality_tells_two_modes_from_one():
     assert one["anchors"] == 200 and one["episodes"] == 40 and one["obs_distance_mean"] < 0.2
 
 
+def test_positive_neighbours_ranks_dataset_neighbours_above_batch_neighbours_above_random_frames():
+    """Observations spread in 6-D and an action that is a smooth function of them: the nearest frames of
+    the whole store act most like the anchor, the nearest of a small batch less, random frames least."""
+    from secd_jax.data.episodes import EpisodeStore
+
+    rng = np.random.default_rng(0)
+    x = rng.uniform(size=(2000, 6)).astype(np.float32)
+    actions = np.stack([x.sum(-1), x[:, 0] - x[:, 1]], -1).astype(np.float32)
+    store = EpisodeStore(obs={"x": x}, actions=actions, episode_ends=np.arange(1, 41) * 50)
+    out = diagnose.positive_neighbours(store, batch_size=20, num_positives=3, horizon=1, anchors=300)
+    d, b, r = (out[k]["chunk_rms_difference_median"] for k in ("dataset", "batch", "random"))
+    assert d < 0.6 * b and b < 0.8 * r, out
+    assert out["dataset"]["obs_distance_median"] < out["batch"]["obs_distance_median"] < out["random"]["obs_distance_median"]
+    assert out["anchors"] == 300 and out["num_positives"] == 3
+    with pytest.raises(ValueError, match="num_positives"):
+        diagnose.positive_neighbours(store, num_positives=1)
+    with pytest.raises(ValueError, match="batch_size"):
+        diagnose.positive_neighbours(store, batch_size=3000)
+
+
 def _grasp_store(episodes: int = 12, T: int = 40):
     """10-D set-point actions of gripper envs: the TCP set-point moves at constant speed (a different
     speed per episode), the rotation is fixed, and the gripper command flips 0 -> 1 mid-episode (a grasp)."""
@@ -657,10 +677,24 @@ def test_main_end_to_end_on_a_hand_made_checkpoint(cup_demos, tmp_path, capsys):
     assert 0 <= report["placement_margin"]["at_end"]["max"] < env.config.success_radius  # the demos all succeed
     assert 0 <= report["demo_multimodality"]["split_fraction"] <= 1
     assert report["alignment_targets"]["run"]["num_knots"] == 16 and 0 <= report["alignment_targets"]["jump_fraction"] <= 1
+    assert "positive_neighbours" not in report  # a paired-positive policy
     printed = capsys.readouterr().out
     assert "demo placements:" in printed and "demo multimodality:" in printed and "alignment targets:" in printed
     with pytest.raises(SystemExit, match="seed-index"):
         diagnose.main(["--checkpoint", str(ckpt), "--seed-index", "3"])
+
+    # a neighbour-positive policy also gets the quality of its positives, at its own P and batch size
+    cfg2 = dataclasses.replace(cfg, policy=dataclasses.replace(cfg.policy, positives="neighbors", num_positives=2))
+    run2 = tmp_path / "run2"
+    experiment.prepare(dataclasses.replace(cfg2, task=dataclasses.replace(cfg2.task, demos=str(path))), run2)
+    ckpt2 = checkpoint.save(run2, 0, {"state": state, "normalizers": prep.normalizers},
+                            config=config_lib.to_dict(cfg2), is_best=True)
+    (run2 / "metrics.jsonl").write_text(json.dumps(_eval_row(0, [0.0], n=2)) + "\n")
+    assert diagnose.main(["--checkpoint", str(ckpt2), "--demos", str(path), *common]) == 0
+    pn = json.loads((run2 / "diagnose" / "diagnose.json").read_text())["positive_neighbours"]
+    assert pn["num_positives"] == 2 and pn["batch_size"] == 16
+    assert all(np.isfinite(pn[src]["chunk_rms_difference_median"]) for src in ("batch", "dataset", "random"))
+    assert "neighbour positives (P = 2)" in capsys.readouterr().out
 
 
 def test_env_config_fields_a_demo_file_predates_count_only_when_not_default():
