@@ -111,11 +111,12 @@ def policy_settings(cfg: dict) -> dict[str, Any]:
         default = config_lib.to_dict(registry.default_config(cfg["policy_name"]))
     except (KeyError, ValueError):
         return {}
-    unused: tuple[str, ...] = ()
-    try:  # fields the method's variant never reads (SECDConfig.unused_fields): not its settings
-        unused = config_lib.from_dict(cfg["policy"]).unused_fields()
-    except (AttributeError, KeyError, TypeError, ValueError):
-        pass
+    try:
+        policy = config_lib.from_dict(cfg["policy"])
+    except (KeyError, TypeError, ValueError):  # a config this version cannot build: every differing field is listed
+        policy = None
+    # fields the configuration never reads (SECDConfig.unused_fields) are not its settings
+    unused = policy.unused_fields() if hasattr(policy, "unused_fields") else ()
     return {k: v for k, v in cfg["policy"].items()
             if k not in _SETTINGS_SHOWN_ELSEWHERE and k not in unused and k in default and v != default[k]}
 

@@ -250,7 +250,8 @@ ROBOMIMIC_PRESETS = ("robomimic_lift", "robomimic_can", "robomimic_square", "rob
 # preset is used with that family (`policy_name=...`), before the user's own overrides (which win).
 # cup_place + dp: DP trains slower than SECD on this data (0.26 / 0.61 / 0.76 / 0.85 at 2500 / 5000 /
 # 7500 / 10000 steps); 25000 steps reached 0.995 +- 0.001 on 3 seeds
-# (experiments/results/cup_place_3seeds_gpu_h200.json), evaluated and checkpointed every 2500 steps.
+# (experiments/results/cup_place_3seeds_gpu_h200.json), evaluated and checkpointed every 2500 steps
+# (5 iterations of the preset's 500 steps: a user who changes train.steps_per_iter changes that period).
 PRESET_METHOD_RECIPES: dict[str, dict[str, tuple[str, ...]]] = {
     "cup_place": {"dp": ("train.steps=25000", "run.eval_every=5", "run.checkpoint_every=5")},
 }
@@ -263,9 +264,8 @@ def from_preset(name: str, overrides: Sequence[str] = ()) -> ExperimentConfig:
     base = preset(name)
     family = base.policy_name
     for item in overrides:
-        key, value = parse_override(item, "override")
-        if key == "policy_name":
-            family = value
+        if parse_override(item, "override")[0] == "policy_name":
+            family = item.split("=", 1)[1]  # the raw text, as `apply_overrides` takes it
     recipe = PRESET_METHOD_RECIPES.get(name, {}).get(family, ())
     return apply_overrides(base, list(recipe) + list(overrides))
 

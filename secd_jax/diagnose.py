@@ -787,14 +787,29 @@ def _standardised_frames(store, horizon: int, action_min_range: float) -> tuple[
     return obs, chunks.reshape(len(act), -1), episode
 
 
+def policy_obs_features(store, obs_norm, n_obs_steps: int) -> np.ndarray:
+    """`[N, n_obs_steps * Do]` every frame's observation as SECD's neighbour positives measure it
+    (positive_space='obs'): the state vector normalised with the run's `obs_norm`, over the history
+    ending at the frame (clamped at its episode's first frame), oldest first."""
+    from secd_jax import normalizer
+
+    x = np.asarray(normalizer.normalize(obs_norm, store.state_obs()), np.float64)
+    ends = np.asarray(store.episode_ends)
+    starts = np.concatenate([[0], ends[:-1]])
+    first = np.repeat(starts, ends - starts)
+    idx = np.maximum(np.arange(len(x))[:, None] - np.arange(n_obs_steps - 1, -1, -1)[None], first[:, None])
+    return x[idx].reshape(len(x), -1)
+
+
 def positive_neighbours(store, *, batch_size: int = 100, num_positives: int = 4, horizon: int = 16, anchors: int = 1000,
-                        seed: int = 0, action_min_range: float = 0.05) -> dict[str, Any]:
+                        seed: int = 0, action_min_range: float = 0.05, features: np.ndarray | None = None) -> dict[str, Any]:
     """How alike the chunks of an observation's neighbour positives are to its own chunk, for neighbours
     found in a training batch (`SECDConfig.positives='neighbors'`, `losses.neighbor_positives`) and in
     the whole training set (the nearest frames of other episodes), against random frames.
 
     store: an `EpisodeStore` as for `demo_multimodality`, in its spaces (standardised observations,
-    min-max normalised chunks). Per anchor frame: a uniform batch of `batch_size` - 1 other frames (as
+    min-max normalised chunks); features: `[N, F]` points to find the neighbours in instead of the
+    standardised frames, e.g. `policy_obs_features` (the space the trainer uses). Per anchor frame: a uniform batch of `batch_size` - 1 other frames (as
     the trainer draws), its `num_positives` - 1 nearest frames in that batch, the as many nearest
     frames of other episodes in the store, and as many random frames. For each source, the medians over
     anchors of the neighbours' mean observation distance and of the RMS difference (normalised action
@@ -804,6 +819,11 @@ def positive_neighbours(store, *, batch_size: int = 100, num_positives: int = 4,
     if num_positives < 2:
         raise ValueError(f"num_positives must be >= 2 (the paired chunk plus neighbours); got {num_positives}")
     obs, chunks, episode = _standardised_frames(store, horizon, action_min_range)
+    if features is not None:
+        features = np.asarray(features, np.float64)
+        if features.ndim != 2 or len(features) != len(obs):
+            raise ValueError(f"features must have shape [N, F] with N = {len(obs)} frames; got {list(features.shape)}")
+        obs = features
     n, k = len(chunks), num_positives - 1
     if not k < batch_size <= n:
         raise ValueError(f"batch_size must lie in ({k}, {n}] (the store's frames); got {batch_size}")
@@ -1413,7 +1433,9 @@ def _summary_lines(report: Mapping[str, Any]) -> list[str]:
             lines.append(f"demo multimodality: chunk spread among {mm['neighbours']} neighbours {mm['spread']['p50']:.3f} "
                          f"(median, normalised units); {mm['split_fraction']:.1%} of neighbourhoods split in two")
         pn = report.get("positive_neighbours")
-        if pn:
+        if pn and "skipped" in pn:
+            lines.append(f"neighbour positives: not measured ({pn['skipped']})")
+        elif pn:
             lines.append(f"neighbour positives (P = {pn['num_positives']}): their chunks differ from the anchor's by "
                          f"{pn['batch']['chunk_rms_difference_median']:.3f} (median RMS, normalised units) in batches of "
                          f"{pn['batch_size']}, {pn['dataset']['chunk_rms_difference_median']:.3f} for the nearest frames of "
@@ -1533,9 +1555,14 @@ def main(argv: list[str] | None = None) -> int:
         else:
             report["demo_multimodality"] = demo_multimodality(store, horizon=prep.policy.horizon)
             if getattr(cfg.policy, "positives", "paired") == "neighbors" and cfg.policy.num_positives > 1:
-                report["positive_neighbours"] = positive_neighbours(
-                    store, batch_size=min(cfg.train.batch_size, len(store.actions)), num_positives=cfg.policy.num_positives,
-                    horizon=prep.policy.horizon)
+                try:  # in the space the trainer measured neighbours in ('embedding' runs: the observations)
+                    report["positive_neighbours"] = positive_neighbours(
+                        store, batch_size=min(cfg.train.batch_size, len(store.actions)),
+                        num_positives=cfg.policy.num_positives, horizon=prep.policy.horizon,
+                        features=policy_obs_features(store, prep.normalizers["obs"], cfg.policy.n_obs_steps))
+                    report["positive_neighbours"]["space"] = "obs"
+                except ValueError as exc:  # e.g. a demos file too small for the batch
+                    report["positive_neighbours"] = {"skipped": str(exc)}
             if any(getattr(cfg.policy, "effective_lambdas", (0.0, 0.0))):
                 report["alignment_targets"] = alignment_targets(store, prep.normalizers["action"], cfg.policy)
             else:

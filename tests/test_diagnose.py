@@ -236,6 +236,20 @@ def test_positive_neighbours_ranks_dataset_neighbours_above_batch_neighbours_abo
     assert d < 0.6 * b and b < 0.8 * r, out
     assert out["dataset"]["obs_distance_median"] < out["batch"]["obs_distance_median"] < out["random"]["obs_distance_median"]
     assert out["anchors"] == 300 and out["num_positives"] == 3
+    # the trainer's space: the run's normaliser over a 2-frame history, first frames clamped to themselves
+    from secd_jax import normalizer
+
+    norm = normalizer.fit(store.state_obs(), "limits")
+    f = diagnose.policy_obs_features(store, norm, 2)
+    x_n = np.asarray(normalizer.normalize(norm, store.state_obs()))
+    assert f.shape == (2000, 12)
+    np.testing.assert_allclose(f[51], np.concatenate([x_n[50], x_n[51]]), rtol=1e-6)
+    np.testing.assert_allclose(f[50], np.concatenate([x_n[50], x_n[50]]), rtol=1e-6)  # an episode's first frame
+    on_f = diagnose.positive_neighbours(store, batch_size=20, num_positives=3, horizon=1, anchors=300, features=f)
+    assert on_f["dataset"]["chunk_rms_difference_median"] < on_f["batch"]["chunk_rms_difference_median"]
+    assert on_f["dataset"]["obs_distance_median"] != out["dataset"]["obs_distance_median"]  # measured in f
+    with pytest.raises(ValueError, match="features must have shape"):
+        diagnose.positive_neighbours(store, features=f[:10])
     with pytest.raises(ValueError, match="num_positives"):
         diagnose.positive_neighbours(store, num_positives=1)
     with pytest.raises(ValueError, match="batch_size"):
@@ -692,7 +706,7 @@ def test_main_end_to_end_on_a_hand_made_checkpoint(cup_demos, tmp_path, capsys):
     (run2 / "metrics.jsonl").write_text(json.dumps(_eval_row(0, [0.0], n=2)) + "\n")
     assert diagnose.main(["--checkpoint", str(ckpt2), "--demos", str(path), *common]) == 0
     pn = json.loads((run2 / "diagnose" / "diagnose.json").read_text())["positive_neighbours"]
-    assert pn["num_positives"] == 2 and pn["batch_size"] == 16
+    assert pn["num_positives"] == 2 and pn["batch_size"] == 16 and pn["space"] == "obs"
     assert all(np.isfinite(pn[src]["chunk_rms_difference_median"]) for src in ("batch", "dataset", "random"))
     assert "neighbour positives (P = 2)" in capsys.readouterr().out
 

@@ -74,6 +74,15 @@ def test_a_cell_names_the_policy_settings_that_differ_from_the_methods_defaults(
                                                       curve_head_init="default"))
         (run / "config.json").write_text(json.dumps(cfg))
         assert results.cell_from_run(run)["policy_settings"] == shown, variant
+    # the neighbour settings count only with neighbour positives; B reads neither eps nor eta
+    cfg["policy"] = config_lib.to_dict(SECDConfig(variant="B", eps=1e-3, eta=1e-3, positive_temperature=2.0))
+    (run / "config.json").write_text(json.dumps(cfg))
+    assert results.cell_from_run(run)["policy_settings"] == {}
+    cfg["policy"] = config_lib.to_dict(SECDConfig(variant="D", eps=1e-3, positives="neighbors", num_positives=4,
+                                                  positive_temperature=2.0))
+    (run / "config.json").write_text(json.dumps(cfg))
+    assert results.cell_from_run(run)["policy_settings"] == {"eps": 1e-3, "positives": "neighbors", "num_positives": 4,
+                                                             "positive_temperature": 2.0}
     cfg["policy"] = config_lib.to_dict(SECDConfig())
     (run / "config.json").write_text(json.dumps(cfg))
     assert results.cell_from_run(run)["policy_settings"] == {}

@@ -131,18 +131,37 @@ class SECDConfig(BackboneFields):
     def uses_heads(self) -> bool:
         return self.variant != "A"
 
-    def unused_fields(self) -> tuple[str, ...]:
-        """The fields this variant's training and sampling never read (A has no heads, clock or alignment;
-        B no clock; C no alignment losses), so a results table does not list them as its settings."""
-        return {"A": ("eps", "eta", "lambda_clock", "lambda_curve", "num_knots", "num_curve_samples", "curve_head_init"),
-                "B": ("lambda_clock",), "C": ("eta", "lambda_clock", "lambda_curve", "num_curve_samples"), "D": ()}[self.variant]
+    @property
+    def uses_clock_loss(self) -> bool:
+        return self.variant == "D"
+
+    @property
+    def uses_curve_loss(self) -> bool:
+        return self.variant in ("B", "D")
 
     @property
     def effective_lambdas(self) -> tuple[float, float]:
         """(lambda_clock, lambda_curve) actually used by this variant."""
-        return {"D": (self.lambda_clock, self.lambda_curve), "C": (0.0, 0.0), "B": (0.0, self.lambda_curve), "A": (0.0, 0.0)}[
-            self.variant
-        ]
+        return (self.lambda_clock if self.uses_clock_loss else 0.0, self.lambda_curve if self.uses_curve_loss else 0.0)
+
+    def unused_fields(self) -> tuple[str, ...]:
+        """The fields this configuration's training and sampling never read (A has no heads, A and B no
+        learned clock, only D and B alignment losses; the neighbour settings need positives='neighbors'),
+        so a results table does not list them as its settings."""
+        unused = set()
+        if not self.uses_heads:
+            unused |= {"num_knots", "curve_head_init"}
+        if not self.learned_clock:  # eps and eta shape the learned clock and its alignment targets only
+            unused |= {"eps", "eta"}
+        if not self.uses_clock_loss:
+            unused.add("lambda_clock")
+        if not self.uses_curve_loss:
+            unused |= {"lambda_curve", "num_curve_samples"}
+        if not (self.uses_clock_loss or self.uses_curve_loss):
+            unused.add("eta")
+        if self.positives == "paired":
+            unused |= {"positive_temperature", "positive_space"}
+        return tuple(sorted(unused))
 
 
 def make(cfg: SECDConfig, obs_spec: Any, action_dim: int) -> Policy:
