@@ -1298,7 +1298,8 @@ def contact_sheets(env, rollout_result: Mapping[str, Any], out_dir, max_episodes
     `rerun_success` says how each re-run ended, since a batch of another size may round differently).
     Rendering needs an OpenGL backend (MUJOCO_GL=egl or osmesa, read when mujoco is first imported);
     without one the error is returned as {"error": ...} with the sheets written before it. After one
-    failure no later call in the same process tries to render again (see _RENDER_FAILURE).
+    failure in this process no later call renders in it again (see _RENDER_FAILURE); the workers'
+    re-runs render in their own processes and are tried whatever this process remembers.
     """
     from envs import render
 
@@ -1310,7 +1311,9 @@ def contact_sheets(env, rollout_result: Mapping[str, Any], out_dir, max_episodes
     if failing.size == 0:
         out["note"] = "no failing episodes" if max_episodes > 0 else "max_episodes is 0"
         return out
-    if _RENDER_FAILURE:
+    # Only a context made in this process can abort it; the workers' rendering (episode_frames) runs in
+    # other processes, so a failure remembered here neither blocks it nor is added to by it.
+    if _RENDER_FAILURE and episode_frames is None:
         out["error"] = f"{_RENDER_FAILURE[0]} (an earlier render in this process failed; not retried)"
         return out
     out_dir = pathlib.Path(out_dir)
@@ -1330,7 +1333,8 @@ def contact_sheets(env, rollout_result: Mapping[str, Any], out_dir, max_episodes
             out["sheets"].append(str(path))
     except Exception as exc:  # no GL backend on this machine: report it, keep the other diagnostics
         out["error"] = f"{type(exc).__name__}: {exc}".splitlines()[0]
-        _RENDER_FAILURE.append(out["error"])
+        if episode_frames is None:
+            _RENDER_FAILURE.append(out["error"])
     return _py(out)
 
 

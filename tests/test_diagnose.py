@@ -392,6 +392,27 @@ def test_contact_sheets_of_a_rollout_without_states_come_from_its_rerun(tmp_path
     assert imageio.imread(out["sheets"][1]).max() == 255 and 20 in imageio.imread(out["sheets"][1])
 
 
+def test_a_failed_render_in_this_process_does_not_block_the_workers_rendering(tmp_path, monkeypatch):
+    """Regression (CI, stop 36): an in-process render failure of an earlier test in the same pytest
+    worker made RoboMimic's contact sheets, which the env workers render in their own processes, report
+    'not retried' without asking them. The memory guards this process's contexts only."""
+    import types
+
+    monkeypatch.setattr(diagnose, "_RENDER_FAILURE", ["NoGLBackend: an earlier in-process failure"])
+    env = types.SimpleNamespace(name="robomimic/lift")
+    res = {"success": np.array([False, True]), "length": np.array([5, 5])}
+    frames = lambda eps: ([np.zeros((2, 12, 16, 3), np.uint8) for _ in eps], np.array([False]))  # noqa: E731
+    out = diagnose.contact_sheets(env, res, tmp_path, max_episodes=1, episode_frames=frames)
+    assert "error" not in out and len(out["sheets"]) == 1 and out["rerun_success"] == [False]
+
+    def worker_failure(eps):
+        raise RuntimeError("a worker has no GL")
+
+    out = diagnose.contact_sheets(env, res, tmp_path, max_episodes=1, episode_frames=worker_failure)
+    assert out["error"] == "RuntimeError: a worker has no GL"
+    assert diagnose._RENDER_FAILURE == ["NoGLBackend: an earlier in-process failure"]  # not this process's
+
+
 def test_skipped_sections_name_their_reason():
     report = {"evaluation": {"episodes": 2}, "expert_parity": {"skipped": "an MJX harness comparison"},
               "failure_phases": {"classified": False, "note": "defined for cup_place only"},
