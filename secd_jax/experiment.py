@@ -225,6 +225,11 @@ def prepare(cfg: config_lib.ExperimentConfig, run_dir: pathlib.Path, normalizers
     policy, planner, idx = _build(cfg, env, normalizers, keys, teacher)
     dataset = data_lib.to_device(train_store, horizon=policy.horizon, n_obs_steps=policy.n_obs_steps)
     dataset = data_lib.normalize_dataset(dataset, normalizers["obs"], normalizers["action"])
+    if policy.dataset_neighbors:  # after normalising: neighbours are measured in the trainer's space
+        t0 = time.time()
+        dataset = data_lib.build_neighbor_index(dataset, policy.dataset_neighbors)
+        log(f"neighbour index: the {policy.dataset_neighbors} nearest windows of other demos for each of "
+            f"{dataset.num_windows} windows ({time.time() - t0:.1f} s)")
     info = {
         "demos": str(path),
         "episodes": store.num_episodes,

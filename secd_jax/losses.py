@@ -5,9 +5,11 @@
 L_clock and L_curve are averaged over the batch AND the K generated candidates; their targets come
 from the paired expert chunk (`secd_jax.alignment`) and are shared by the K candidates of a group.
 
-The drifting positives are the paired chunk (P = 1, the paper) or, with `neighbor_positives`, the
-paired chunk plus the chunks of the P-1 nearest observations of the batch, kernel-weighted: one
-positive per observation cannot show the estimator several expert modes (docs/DRIFTING.md).
+The drifting positives are the paired chunk (P = 1, the paper) or the paired chunk plus the chunks of
+P-1 neighbouring observations, kernel-weighted (`neighbor_weights`): the nearest of the batch
+(`neighbor_positives`) or of the training set's other demonstrations, from an index built once
+(`indexed_positives`, `secd_jax.data.build_neighbor_index`). One positive per observation cannot show
+the estimator several expert modes (docs/DRIFTING.md).
 """
 
 from __future__ import annotations
@@ -35,22 +37,36 @@ def curve_loss(curve_samples: jax.Array, curve_star: jax.Array) -> jax.Array:
     return jnp.mean((curve_samples - jax.lax.stop_gradient(curve_star)) ** 2)
 
 
+def neighbor_weights(distance: jax.Array, temperature: float) -> jax.Array:
+    """`[B, P]` drifting weights of the paired chunk (column 0, weight 1) and of P-1 neighbours at
+    observation distances `distance` `[B, P-1]` (>= 0). The kernel (the one place it is written):
+
+        w_bj = exp(-d_bj / (T * dbar)),   dbar = mean of d over all B * (P-1) neighbour pairs of the batch
+
+    (global, like the estimator's S), so the temperature T > 0 is unitless and means the same in any
+    distance space; all-equal observations (dbar = 0) give every weight 1. No gradient flows through it.
+    """
+    if not temperature > 0:
+        raise ValueError(f"temperature must be > 0; got {temperature}")
+    dist = jax.lax.stop_gradient(jnp.asarray(distance, jnp.float32))
+    ones = jnp.ones(dist.shape[:1] + (1,), jnp.float32)
+    if dist.shape[1] == 0:
+        return ones
+    dbar = jnp.maximum(jnp.mean(dist), 1e-12)
+    return jnp.concatenate([ones, jnp.exp(-dist / (temperature * dbar))], axis=1)
+
+
 def neighbor_positives(features: jax.Array, chunks: jax.Array, num_positives: int, temperature: float):
     """Each observation's drifting positives: its paired chunk and the chunks of its P-1 nearest
-    observations in the batch, with an observation-similarity kernel as their weights.
+    observations in the batch, weighted by `neighbor_weights`.
 
     Args:
       features: `[B, F]` each observation's point in the distance space (normalised observation or
         detached encoder embedding); no gradient flows through it.
       chunks: `[B, H, Da]` the paired normalised expert chunks.
       num_positives: P (1 <= P <= B); P = 1 gives the paired chunk alone with weight 1.
-      temperature: T > 0 of the kernel below (large T = equal weights, as the drifting paper's
-        same-class positives).
-
-    The kernel (the one place it is written):
-        w_bj = exp(-d_bj / (T * dbar)),   d_bj = ||f_b - f_j||_2,
-        dbar = mean of d over all B * (P-1) neighbour pairs of the batch (global, like the estimator's S),
-    so T is unitless and means the same in either distance space; the paired chunk has d = 0, weight 1.
+      temperature: T > 0 of the kernel (large T = equal weights, as the drifting paper's
+        same-class positives), with d_bj = ||f_b - f_j||_2.
 
     Returns:
       (positives `[B, P, H, Da]`, weights `[B, P]`, index `[B, P]` into the batch); column 0 is the
@@ -73,10 +89,29 @@ def neighbor_positives(features: jax.Array, chunks: jax.Array, num_positives: in
     sq = jnp.where(jnp.eye(b, dtype=bool), jnp.inf, sq)
     neg_sq, nbr = jax.lax.top_k(-sq, num_positives - 1)  # [B, P-1], nearest first
     dist = jnp.sqrt(jnp.maximum(-neg_sq, 0.0))
-    dbar = jnp.maximum(jnp.mean(dist), 1e-12)  # all-equal observations: every weight 1
-    weights = jnp.concatenate([jnp.ones((b, 1), jnp.float32), jnp.exp(-dist / (temperature * dbar))], axis=1)
+    weights = neighbor_weights(dist, temperature)
     index = jnp.concatenate([self_index, nbr], axis=1)
-    return chunks[index], jax.lax.stop_gradient(weights), index
+    return chunks[index], weights, index
+
+
+def indexed_positives(chunks: jax.Array, neighbor_chunks: jax.Array, neighbor_distance: jax.Array, temperature: float):
+    """Each observation's drifting positives from a training-set neighbour index: its paired chunk and
+    the chunks of its P-1 nearest windows of other demonstrations, as the sampler gathers them
+    (`secd_jax.data.build_neighbor_index`, batch keys 'neighbor_actions' / 'neighbor_distance'),
+    weighted by `neighbor_weights`.
+
+    chunks `[B, H, Da]`, neighbor_chunks `[B, P-1, H, Da]`, neighbor_distance `[B, P-1]`
+    -> (positives `[B, P, H, Da]`, weights `[B, P]`), column 0 the paired chunk.
+    """
+    b, h, da = chunks.shape
+    k = neighbor_chunks.shape[1] if neighbor_chunks.ndim == 4 else -1
+    if neighbor_chunks.shape != (b, k, h, da):
+        raise ValueError(f"neighbor_chunks must have shape [B, P-1, H, Da] = [{b}, P-1, {h}, {da}]; "
+                         f"got {list(neighbor_chunks.shape)}")
+    if neighbor_distance.shape != (b, k):
+        raise ValueError(f"neighbor_distance must have shape [B, P-1] = [{b}, {k}]; got {list(neighbor_distance.shape)}")
+    positives = jnp.concatenate([chunks[:, None], jnp.asarray(neighbor_chunks, chunks.dtype)], axis=1)
+    return jax.lax.stop_gradient(positives), neighbor_weights(neighbor_distance, temperature)
 
 
 def total_loss(drift_term: jax.Array, clock_term: jax.Array, curve_term: jax.Array, lambda_clock: float, lambda_curve: float):

@@ -171,3 +171,63 @@ def test_normalize_dataset_applies_training_fit(store, dataset):
     assert normed.window_start is dataset.window_start
     train_rows = np.asarray(normed.obs)[: LENGTHS[0] + LENGTHS[1]]
     assert train_rows.min() >= -1 - 1e-6 and train_rows.max() <= 1 + 1e-6
+
+
+# ------------------------------------------------------------------------------ neighbour index
+def _random_store(seed=1, lengths=(20, 25, 18, 30, 22)):
+    rng = np.random.default_rng(seed)
+    n = sum(lengths)
+    return EpisodeStore(obs={"pos": rng.normal(size=(n, 3)), "vel": rng.normal(size=(n, 2))},
+                        actions=rng.normal(size=(n, 2)), episode_ends=np.cumsum(lengths), obs_keys=("pos", "vel"))
+
+
+@pytest.mark.parametrize("block", [7, 512])
+def test_neighbor_index_is_the_exact_k_nearest_windows_of_other_episodes(block):
+    from secd_jax.data.sampler import build_neighbor_index, window_features
+
+    st = _random_store()
+    ds = to_device(st, horizon=16, n_obs_steps=2, n_action_steps=8)
+    assert ds.num_neighbors == 0 and "neighbor_actions" not in gather_batch(ds, jnp.arange(3), jax.random.PRNGKey(0))
+    got = build_neighbor_index(ds, 5, block=block)
+    f = np.asarray(window_features(ds), np.float64)
+    table = build_window_table(st.episode_ends, 16, 2, 8)
+    d = np.linalg.norm(f[:, None] - f[None], axis=-1)
+    d[table.lo[:, None] == table.lo[None, :]] = np.inf  # own episode excluded
+    want = np.argsort(d, axis=1, kind="stable")[:, :5]
+    np.testing.assert_array_equal(np.asarray(got.neighbor_window), want)
+    np.testing.assert_allclose(np.asarray(got.neighbor_distance), np.take_along_axis(d, want, 1), rtol=1e-5, atol=1e-6)
+    assert got.num_neighbors == 5 and np.all(table.lo[want] != table.lo[:, None])
+    # window_features is the batch's obs history flattened (the trainer's positive_space='obs')
+    np.testing.assert_allclose(f[:4], np.asarray(gather_batch(ds, jnp.arange(4), jax.random.PRNGKey(0))["obs"]).reshape(4, -1))
+
+
+@pytest.mark.parametrize("offsets", [None, [0, 3, 1, 9]])
+def test_batches_of_an_indexed_dataset_carry_their_neighbours_chunks(offsets):
+    from secd_jax.data.sampler import build_neighbor_index, gather_windows
+
+    st = _random_store()
+    ds = build_neighbor_index(to_device(st, horizon=16, n_obs_steps=2, n_action_steps=8), 3)
+    ids = jnp.array([0, 5, 17, 40], jnp.int32)
+    off = None if offsets is None else jnp.asarray(offsets, jnp.int32)
+    batch = gather_windows(ds, ids, off, action_start=1)
+    assert batch["neighbor_actions"].shape == (4, 3, 16, 2) and batch["neighbor_distance"].shape == (4, 3)
+    nbr = np.asarray(ds.neighbor_window)[np.asarray(ids)]
+    room = np.asarray(ds.window_room)[nbr]
+    n_off = np.zeros_like(nbr) if offsets is None else np.minimum(np.asarray(offsets)[:, None], room)
+    for j in range(3):  # neighbour j of each anchor is read exactly as a batch of those windows would be
+        ref = gather_windows(ds, jnp.asarray(nbr[:, j]), jnp.asarray(n_off[:, j]), action_start=1)["actions"]
+        np.testing.assert_array_equal(np.asarray(batch["neighbor_actions"][:, j]), np.asarray(ref))
+    np.testing.assert_array_equal(batch["neighbor_distance"], np.asarray(ds.neighbor_distance)[np.asarray(ids)])
+    # jittable and through sample_batch as the trainer draws
+    b = _sample_jit(ds, jax.random.PRNGKey(0), batch_size=6)
+    assert b["neighbor_actions"].shape == (6, 3, 16, 2)
+
+
+def test_neighbor_index_bad_input():
+    from secd_jax.data.sampler import build_neighbor_index
+
+    ds = to_device(_random_store(lengths=(20, 25)), horizon=16, n_obs_steps=2, n_action_steps=8)
+    with pytest.raises(ValueError, match="num_neighbors"):
+        build_neighbor_index(ds, 0)
+    with pytest.raises(ValueError, match="windows of other episodes"):
+        build_neighbor_index(ds, 1000)

@@ -67,6 +67,8 @@ def test_neighbor_positives_bad_input(kwargs, match):
         (dict(positives="neighbors", positive_temperature=0.0), "positive_temperature"),
         (dict(positives="neighbors", positive_temperature=-1.0), "positive_temperature"),
         (dict(positives="neighbors", positive_space="latent"), "positive_space must be one of"),
+        (dict(positives="neighbors", neighbor_source="episode"), "neighbor_source must be one of"),
+        (dict(positives="neighbors", neighbor_source="dataset", positive_space="embedding"), "needs positive_space='obs'"),
     ],
 )
 def test_config_bad_input(kwargs, match):
@@ -144,3 +146,47 @@ def test_three_mode_generator():
     step = 1e-3
     moved = toy.three_mode_chunks(p + step) - toy.three_mode_chunks(p)
     assert float(jnp.max(jnp.abs(moved))) < 10 * step
+
+
+# ------------------------------------------------------------------ training-set neighbour index
+def test_indexed_positives_use_the_one_kernel():
+    """The index's positives: the paired chunk first (weight 1), then the gathered neighbours, weighted
+    by the same kernel as batch neighbours at the same distances."""
+    chunks = jnp.arange(5, dtype=jnp.float32)[:, None, None] * jnp.ones((5, 4, 2))
+    f = jnp.array([[0.0], [0.1], [0.3], [1.0], [1.05]])
+    pos_b, w_b, idx = losses.neighbor_positives(f, chunks, 3, 0.5)
+    dist = jnp.abs(f[idx[:, 1:], 0] - f)  # [B, P-1]
+    pos_i, w_i = losses.indexed_positives(chunks, chunks[idx[:, 1:]], dist, 0.5)
+    np.testing.assert_array_equal(pos_i, pos_b)
+    np.testing.assert_allclose(w_i, w_b, rtol=1e-4)  # the batch search's distances come from an expansion
+    with pytest.raises(ValueError, match=r"neighbor_chunks must have shape \[B, P-1, H, Da\]"):
+        losses.indexed_positives(chunks, jnp.zeros((5, 2, 3, 2)), dist, 0.5)
+    with pytest.raises(ValueError, match=r"neighbor_distance must have shape \[B, P-1\]"):
+        losses.indexed_positives(chunks, chunks[idx[:, 1:]], dist[:, :1], 0.5)
+
+
+def test_dataset_neighbors_loss_is_the_objective_on_the_gathered_positives():
+    cfg = SECDConfig(variant="D", num_candidates=4, network=NET, positives="neighbors", num_positives=3,
+                     neighbor_source="dataset", positive_temperature=0.7)
+    assert cfg.dataset_neighbors == 2 and SECDConfig().dataset_neighbors == 0
+    assert "neighbor_source" in SECDConfig().unused_fields() and "neighbor_source" not in cfg.unused_fields()
+    policy = secd.make(cfg, OBS, 2)
+    assert policy.dataset_neighbors == 2
+    params = policy.init(jax.random.PRNGKey(0))
+    b = toy.sample(jax.random.PRNGKey(4), 6)
+    nbr = toy.sample(jax.random.PRNGKey(5), 12)["actions"].reshape(6, 2, 16, 2)
+    dist = jax.random.uniform(jax.random.PRNGKey(6), (6, 2))
+    batch = {"obs": b["obs"], "actions": b["actions"], "neighbor_actions": nbr, "neighbor_distance": dist}
+    loss, metrics = policy.loss_fn(params, batch, jax.random.PRNGKey(1))
+    # the same network output scored against the explicitly built positives
+    ref_cfg = dataclasses.replace(cfg, positives="paired", num_positives=1, neighbor_source="batch")
+    paired = secd.make(ref_cfg, OBS, 2)
+    z = jax.random.normal(jax.random.PRNGKey(1), (6, 4, 16, 2))
+    out = paired.generate(params, b["obs"], z)
+    pos, w = losses.indexed_positives(b["actions"], nbr, dist, 0.7)
+    ref, _ = losses.secd_objective(out["actions"], b["actions"], coeffs=out["coeffs"], phi=out["phi"],
+                                   positives=pos, positive_weights=w)
+    np.testing.assert_allclose(float(loss), float(ref), rtol=1e-5)
+    np.testing.assert_allclose(float(metrics["positive_weight_mean"]), float(jnp.mean(w[:, 1:])), rtol=1e-6)
+    with pytest.raises(ValueError, match="build_neighbor_index"):
+        policy.loss_fn(params, {"obs": b["obs"], "actions": b["actions"]}, jax.random.PRNGKey(1))

@@ -7,6 +7,7 @@ dataset file -> EpisodeStore (episodes.py) -> split_store (split.py) -> to_devic
 from secd_jax.data.episodes import DatasetConfig, EpisodeStore, from_robomimic_hdf5, from_zarr, load_dataset
 from secd_jax.data.sampler import (
     DeviceDataset,
+    build_neighbor_index,
     draw_offsets,
     epoch_window_ids,
     gather_batch,
@@ -15,14 +16,15 @@ from secd_jax.data.sampler import (
     sample_batch,
     sample_indices,
     to_device,
+    window_features,
 )
 from secd_jax.data.split import downsample_mask, get_val_mask, split_episodes, split_store
 from secd_jax.data.windows import WindowTable, build_window_table, create_indices, window_frame_indices
 
 __all__ = [
     "DatasetConfig", "EpisodeStore", "from_robomimic_hdf5", "from_zarr", "load_dataset",
-    "DeviceDataset", "draw_offsets", "epoch_window_ids", "gather_batch", "gather_windows", "normalize_dataset",
-    "sample_batch", "sample_indices", "to_device",
+    "DeviceDataset", "build_neighbor_index", "draw_offsets", "epoch_window_ids", "gather_batch", "gather_windows", "normalize_dataset",
+    "sample_batch", "sample_indices", "to_device", "window_features",
     "downsample_mask", "get_val_mask", "split_episodes", "split_store",
     "WindowTable", "build_window_table", "create_indices", "window_frame_indices",
 ]

@@ -20,6 +20,10 @@ this window's start can move and still be a valid window of the same episode (DP
 shifted window never leaves its episode and pads exactly like an unshifted one. max_offset = 0 (the
 default, used for the state tasks) gives DP's SequenceSampler batches exactly.
 
+Neighbour index (SECD's training-set neighbour positives): `build_neighbor_index(dataset, K)` finds,
+once, each window's K nearest windows of OTHER episodes in the normalised state-vector history, and
+from then on every batch also holds "neighbor_actions" [B, K, H, Da] and "neighbor_distance" [B, K].
+
 Normalisation: fit on the TRAINING split's host arrays (`train_store.state_obs()`,
 `train_store.actions`) with `secd_jax.normalizer.fit`, then `normalize_dataset` applies it once to the
 device arrays, so the hot loop does no normalising.
@@ -48,6 +52,8 @@ class DeviceDataset:
     Static (treedef): horizon, n_obs_steps, n_action_steps; obs_keys / obs_dims (the state-vector
     parts) with obs_shift (True = the key shifts with the actions under the temporal offset);
     image_keys with image_shift.
+    Optional (leaves, None until `build_neighbor_index`): neighbor_window [W, K] int32, each window's K
+    nearest windows of other episodes, nearest first; neighbor_distance [W, K] float32 their distances.
     """
 
     obs: jax.Array
@@ -65,6 +71,8 @@ class DeviceDataset:
     obs_shift: tuple[bool, ...]
     image_keys: tuple[str, ...]
     image_shift: tuple[bool, ...]
+    neighbor_window: jax.Array | None = None
+    neighbor_distance: jax.Array | None = None
 
     @property
     def num_windows(self) -> int:
@@ -82,10 +90,16 @@ class DeviceDataset:
     def action_dim(self) -> int:
         return int(self.actions.shape[1])
 
+    @property
+    def num_neighbors(self) -> int:
+        """K of the neighbour index (0 = none built)."""
+        return 0 if self.neighbor_window is None else int(self.neighbor_window.shape[1])
+
 
 jax.tree_util.register_dataclass(
     DeviceDataset,
-    data_fields=["obs", "images", "actions", "window_start", "window_lo", "window_hi", "window_room"],
+    data_fields=["obs", "images", "actions", "window_start", "window_lo", "window_hi", "window_room",
+                 "neighbor_window", "neighbor_distance"],
     meta_fields=["horizon", "n_obs_steps", "n_action_steps", "obs_keys", "obs_dims", "obs_shift",
                  "image_keys", "image_shift"],
 )
@@ -189,8 +203,9 @@ def gather_windows(
     window_ids: [B] int; offsets: [B] int in [0, room] (None = 0). action_start: static, where the
     action chunk starts relative to the (shifted) first obs frame; 0 = DP (actions are the whole
     window), n_obs_steps - 1 = the chunk begins at the last proprioceptive step.
-    Returns {"obs": [B, n_obs, Do], "actions": [B, H, Da]} and "images": {key: [B, n_obs, ...]} when
-    the dataset has image keys.
+    Returns {"obs": [B, n_obs, Do], "actions": [B, H, Da]}, "images": {key: [B, n_obs, ...]} when
+    the dataset has image keys, and "neighbor_actions" [B, K, H, Da] / "neighbor_distance" [B, K] when
+    it has a neighbour index (`build_neighbor_index`).
     """
     n_obs, horizon = dataset.n_obs_steps, dataset.horizon
     action_start = check_int("action_start", action_start, min_value=0, max_value=n_obs - 1)
@@ -214,6 +229,17 @@ def gather_windows(
         # Two gathers and a static per-column select: cheap for low-dim vectors, and keeps one flat array.
         obs = jnp.where(jnp.asarray(shift_cols), dataset.obs[idx_shift], dataset.obs[idx_stay])
     batch: dict[str, Any] = {"obs": obs, "actions": dataset.actions[idx_act]}
+    if dataset.neighbor_window is not None:
+        # Each neighbour window is read as the anchor is: moved by the anchor's offset (at most its own
+        # room, so it stays a window of its episode), its chunk from the same action_start.
+        nbr = dataset.neighbor_window[window_ids]                                  # [B, K]
+        n_start = dataset.window_start[nbr]
+        if offsets is not None:
+            n_start = n_start + jnp.minimum(jnp.asarray(offsets, jnp.int32)[:, None], dataset.window_room[nbr])
+        n_idx = jnp.clip(n_start[..., None] + action_start + t_act[None], dataset.window_lo[nbr][..., None],
+                         dataset.window_hi[nbr][..., None])                         # [B, K, H]
+        batch["neighbor_actions"] = dataset.actions[n_idx]                          # [B, K, H, Da]
+        batch["neighbor_distance"] = dataset.neighbor_distance[window_ids]         # [B, K]
     if dataset.image_keys:
         batch["images"] = {k: dataset.images[k][idx_shift if s else idx_stay]
                            for k, s in zip(dataset.image_keys, dataset.image_shift)}
@@ -274,6 +300,65 @@ def epoch_window_ids(key: jax.Array, num_windows: int, batch_size: int) -> jax.A
     steps = -(-num_windows // batch_size)
     perm = jax.random.permutation(key, num_windows).astype(jnp.int32)
     return perm[jnp.arange(steps * batch_size) % num_windows].reshape(steps, batch_size)
+
+
+def window_features(dataset: DeviceDataset) -> jax.Array:
+    """`[W, n_obs * Do]` each window's state-vector history at offset 0, flattened (oldest step first):
+    the points `build_neighbor_index` measures distances between, as the batch's obs flattened are
+    (SECDConfig.positive_space='obs')."""
+    ids = jnp.arange(dataset.num_windows, dtype=jnp.int32)
+    return gather_windows(dataset, ids)["obs"].reshape(dataset.num_windows, -1).astype(jnp.float32)
+
+
+def _nearest_of_other_episodes(feats, sq, lo, q, k: int):
+    """q [b] window ids -> ([b, K] ids, [b, K] distances) of their K nearest windows of other episodes
+    (episodes told apart by their first frame `lo`), nearest first."""
+    d2 = sq[q][:, None] + sq[None, :] - 2.0 * feats[q] @ feats.T                  # [b, W]
+    d2 = jnp.where(lo[q][:, None] == lo[None, :], jnp.inf, d2)
+    _, ids = jax.lax.top_k(-d2, k)
+    # exact distances of the chosen (the expansion above loses digits for near pairs), re-sorted
+    dist = jnp.linalg.norm(feats[ids] - feats[q][:, None], axis=-1)
+    order = jnp.argsort(dist, axis=-1, stable=True)
+    return jnp.take_along_axis(ids, order, -1).astype(jnp.int32), jnp.take_along_axis(dist, order, -1)
+
+
+def build_neighbor_index(dataset: DeviceDataset, num_neighbors: int, *, block: int = 512, log=None) -> DeviceDataset:
+    """The dataset with each window's `num_neighbors` nearest windows of OTHER episodes, found once.
+
+    Distances are Euclidean between `window_features` (normalise the dataset first, `normalize_dataset`:
+    the trainer's space). Windows of the window's own episode are left out: the nearest of those are its
+    own next and previous steps, whose chunks are its own shifted by a step, while the point of
+    neighbour positives is how other demonstrations acted in a like situation. Exact brute force on the
+    device, `block` query windows at a time (memory `block * W` floats), O(W^2 F) work: seconds on a GPU
+    for the 2500-demo Cup Place set (~3e5 windows), and it is run once per training run.
+
+    Returns `dataclasses.replace(dataset, neighbor_window [W, K] int32, neighbor_distance [W, K] float32)`,
+    nearest first. Raises ValueError if fewer than K windows belong to other episodes than some window's.
+    """
+    k = check_int("num_neighbors", num_neighbors, min_value=1)
+    block = check_int("block", block, min_value=1)
+    w = dataset.num_windows
+    episode = np.asarray(jax.device_get(dataset.window_lo))
+    _, counts = np.unique(episode, return_counts=True)
+    if w - counts.max() < k:
+        raise ValueError(f"num_neighbors = {k} but the largest episode's windows have only {w - int(counts.max())} "
+                         f"windows of other episodes ({w} windows in {len(counts)} episodes)")
+    feats = window_features(dataset)                                              # [W, F]
+    sq = jnp.sum(feats**2, axis=-1)
+    n_blocks = -(-w // block)
+    pad = n_blocks * block - w
+    q_ids = jnp.pad(jnp.arange(w, dtype=jnp.int32), (0, pad)).reshape(n_blocks, block)
+    search = jax.jit(_nearest_of_other_episodes, static_argnums=4)  # the arrays are arguments, not constants
+    ids, dists = [], []
+    for i in range(n_blocks):
+        a, b = search(feats, sq, dataset.window_lo, q_ids[i], k)
+        ids.append(a)
+        dists.append(b)
+        if log is not None and (i + 1) % max(1, n_blocks // 10) == 0:
+            log(f"neighbour index: {min((i + 1) * block, w)} / {w} windows")
+    ids = jnp.concatenate(ids)[:w]
+    dists = jnp.concatenate(dists)[:w].astype(jnp.float32)
+    return dataclasses.replace(dataset, neighbor_window=ids, neighbor_distance=dists)
 
 
 def normalize_dataset(dataset: DeviceDataset, obs_norm: Any = None, action_norm: Any = None) -> DeviceDataset:

@@ -254,6 +254,10 @@ class Policy:
       and with heads 'coeffs' `[B, K, L, Da]`, 'phi' `[B, K, H]`, with a learned clock 'logits'
       `[B, K, H-1]`} (one U-Net call); onedp: (params['generator'], obs, z `[B, H, Da]`) -> actions
       `[B, H, Da]` (unclipped x0-prediction at t_init).
+    dataset_neighbors: K > 0 when loss_fn reads each window's K nearest training windows of other
+      demonstrations from the batch ('neighbor_actions' `[B, K, H, Da]`, 'neighbor_distance' `[B, K]`):
+      the trainer then builds the dataset's index once (`secd_jax.data.build_neighbor_index`). SECD's
+      neighbor_source='dataset'; 0 for every other policy.
     lr_groups: the per-subtree learning rates {params path prefix: lr} of the method's paper (onedp:
       {'generator': 1e-6}); the trainer reads them from TrainConfig.lr_groups, which the registry's
       training defaults set (`registry.train_defaults`).
@@ -274,6 +278,7 @@ class Policy:
     has_clock: bool = False
     backbone: Any = None
     generate: Callable[..., Any] | None = None
+    dataset_neighbors: int = 0
     lr_groups: Mapping[str, float] = dataclasses.field(default_factory=dict)
     internals: Mapping[str, Any] = dataclasses.field(default_factory=dict)
 
@@ -298,7 +303,7 @@ class Policy:
         """A family's Policy with the fields every family fills alike: horizon and n_obs_steps from the
         config's backbone fields (`backbone_config`), init_fn and encoder_cfg from `backbone` (a
         `Backbone`) unless given. obs_spec: the normalised spec (`normalize_obs_spec`). named: has_clock,
-        generate, lr_groups, internals."""
+        generate, dataset_neighbors, lr_groups, internals."""
         held = backbone_config(cfg)
         if init_fn is None or encoder_cfg is None:
             if backbone is None:

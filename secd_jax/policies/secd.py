@@ -29,6 +29,7 @@ from secd_jax.policies.base import BackboneFields, Policy, normalize_obs_spec, r
 VARIANTS = ("A", "B", "C", "D")
 POSITIVES = ("paired", "neighbors")
 POSITIVE_SPACES = ("obs", "embedding")
+NEIGHBOR_SOURCES = ("batch", "dataset")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -59,6 +60,12 @@ class SECDConfig(BackboneFields):
     positive_space: where neighbours are measured: 'obs' (the flattened normalised observation, all
       history steps) or 'embedding' (the encoder's output, detached and L2-normalised, as IDP).
       With DP's identity state encoder the embedding is the observation's direction only.
+    neighbor_source: where the P-1 neighbours come from: 'batch' (the nearest observations of the
+      training batch) or 'dataset' (the nearest windows of OTHER demonstrations in the whole training
+      set, from an index the trainer builds once, `secd_jax.data.build_neighbor_index`; needs
+      positive_space='obs', since an embedding moves while the network trains). On a full task a
+      batch of 100 holds few like situations, so batch neighbours are other situations (measured on
+      Cup Place: experiments/results/diagnostics/cup_place_positive_neighbours_cpu.json).
     latent_scale: inference only: the sampled latent is latent_scale * z, z ~ N(0, I) (1 = the paper;
       0 = the generator's output at z = 0, deterministic). Training always draws z ~ N(0, I). Below 1
       the policy commits less to the spread of the demonstrations (per-episode expert styles the
@@ -81,6 +88,7 @@ class SECDConfig(BackboneFields):
     num_positives: int = 1
     positive_temperature: float = 1.0
     positive_space: str = "obs"
+    neighbor_source: str = "batch"
     latent_scale: float = 1.0
 
     # Fields that only change how a trained network is sampled: `secd eval` may set them on a checkpoint.
@@ -118,6 +126,19 @@ class SECDConfig(BackboneFields):
         V.check_float("SECDConfig.positive_temperature", self.positive_temperature, low=0.0, low_inclusive=False)
         if self.positive_space not in POSITIVE_SPACES:
             raise ValueError(f"SECDConfig.positive_space must be one of {POSITIVE_SPACES}; got {self.positive_space!r}")
+        if self.neighbor_source not in NEIGHBOR_SOURCES:
+            raise ValueError(f"SECDConfig.neighbor_source must be one of {NEIGHBOR_SOURCES}; got {self.neighbor_source!r}")
+        if self.neighbor_source == "dataset" and self.positive_space != "obs":
+            raise ValueError("SECDConfig.neighbor_source='dataset' needs positive_space='obs': the index is built once "
+                             "before training, and the encoder's embedding moves while the network trains")
+
+    @property
+    def dataset_neighbors(self) -> int:
+        """K of the training-set neighbour index the loss reads (batch keys 'neighbor_actions' /
+        'neighbor_distance'); 0 when the positives need none."""
+        if self.positives == "neighbors" and self.neighbor_source == "dataset":
+            return self.num_positives - 1
+        return 0
 
     @property
     def knots(self) -> int:
@@ -160,7 +181,7 @@ class SECDConfig(BackboneFields):
         if not (self.uses_clock_loss or self.uses_curve_loss):
             unused.add("eta")
         if self.positives == "paired":
-            unused |= {"positive_temperature", "positive_space"}
+            unused |= {"positive_temperature", "positive_space", "neighbor_source"}
         return tuple(sorted(unused))
 
 
@@ -238,7 +259,14 @@ def make(cfg: SECDConfig, obs_spec: Any, action_dim: int) -> Policy:
         out = _generate(params, cond, z)
         lam_clock, lam_curve = cfg.effective_lambdas
         positives = weights = None  # 'paired': the paired chunk, exactly as before the option existed
-        if cfg.positives == "neighbors":
+        if cfg.dataset_neighbors:
+            if "neighbor_actions" not in batch or "neighbor_distance" not in batch:
+                raise ValueError(f"neighbor_source='dataset' reads batch['neighbor_actions'] [B, {cfg.dataset_neighbors}, H, Da] "
+                                 f"and batch['neighbor_distance']: build the dataset's index first, "
+                                 f"secd_jax.data.build_neighbor_index(dataset, {cfg.dataset_neighbors})")
+            positives, weights = losses.indexed_positives(
+                expert, batch["neighbor_actions"], batch["neighbor_distance"], cfg.positive_temperature)
+        elif cfg.positives == "neighbors":
             positives, weights, _ = losses.neighbor_positives(
                 _positive_features(batch["obs"], cond), expert, cfg.num_positives, cfg.positive_temperature)
         loss, metrics = losses.secd_objective(
@@ -276,4 +304,5 @@ def make(cfg: SECDConfig, obs_spec: Any, action_dim: int) -> Policy:
         return actions
 
     return Policy.create(f"secd-{cfg.variant}", cfg, spec, da, nfe=1, init_fn=init_fn, loss_fn=loss_fn,
-                         sample_fn=sample_fn, encoder_cfg=enc_cfg, generate=generate, has_clock=cfg.learned_clock)
+                         sample_fn=sample_fn, encoder_cfg=enc_cfg, generate=generate, has_clock=cfg.learned_clock,
+                         dataset_neighbors=cfg.dataset_neighbors)
