@@ -132,3 +132,16 @@ def test_setpoint_store_holds_the_next_recorded_setpoint(tiny_cup_place_demos):
         start = end
     delta = config_lib.apply_overrides(cfg, ["task.action_repr=delta"])
     np.testing.assert_array_equal(experiment.load_store(delta, env, tiny_cup_place_demos, keys).actions, raw.actions)
+
+
+def test_secd_with_training_set_neighbour_positives_trains_and_reevaluates(workdir, capsys):
+    """neighbor_source='dataset': the trainer builds the index once and the loss reads it (the kernel's
+    mean weight is logged); evaluation needs neither the index nor the demos."""
+    run = _train(workdir, "secd-D-dataset-neighbours",
+                 ["--policy.variant=D", "--policy.num_candidates=2", "--policy.positives=neighbors",
+                  "--policy.num_positives=3", "--policy.neighbor_source=dataset"])
+    assert "neighbour index: the 2 nearest windows of other demos" in capsys.readouterr().out
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    weights = [r["positive_weight_mean"][0] for r in rows if r["kind"] == "train"]
+    assert weights and all(0.0 < w <= 1.0 for w in weights)
+    _check(run, _eval_without_demos(workdir, run, capsys), "secd-D")
