@@ -1440,7 +1440,8 @@ def _summary_lines(report: Mapping[str, Any]) -> list[str]:
         if pn and "skipped" in pn:
             lines.append(f"neighbour positives: not measured ({pn['skipped']})")
         elif pn:
-            lines.append(f"neighbour positives (P = {pn['num_positives']}): their chunks differ from the anchor's by "
+            lines.append(f"neighbour positives (P = {pn['num_positives']}, trained from the {pn.get('trained_with', 'batch')}): "
+                         f"their chunks differ from the anchor's by "
                          f"{pn['batch']['chunk_rms_difference_median']:.3f} (median RMS, normalised units) in batches of "
                          f"{pn['batch_size']}, {pn['dataset']['chunk_rms_difference_median']:.3f} for the nearest frames of "
                          f"the whole set, {pn['random']['chunk_rms_difference_median']:.3f} for random frames")
@@ -1564,7 +1565,9 @@ def main(argv: list[str] | None = None) -> int:
                         store, batch_size=min(cfg.train.batch_size, len(store.actions)),
                         num_positives=cfg.policy.num_positives, horizon=prep.policy.horizon,
                         features=policy_obs_features(store, prep.normalizers["obs"], cfg.policy.n_obs_steps))
-                    report["positive_neighbours"]["space"] = "obs"
+                    # which of the two sources the run trained with; the "dataset" figures here are of
+                    # the whole demos file (both splits), the run's index of its training split only
+                    report["positive_neighbours"].update(space="obs", trained_with=cfg.policy.neighbor_source)
                 except ValueError as exc:  # e.g. a demos file too small for the batch
                     report["positive_neighbours"] = {"skipped": str(exc)}
             if any(getattr(cfg.policy, "effective_lambdas", (0.0, 0.0))):

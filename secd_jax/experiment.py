@@ -227,7 +227,7 @@ def prepare(cfg: config_lib.ExperimentConfig, run_dir: pathlib.Path, normalizers
     dataset = data_lib.normalize_dataset(dataset, normalizers["obs"], normalizers["action"])
     if policy.dataset_neighbors:  # after normalising: neighbours are measured in the trainer's space
         t0 = time.time()
-        dataset = data_lib.build_neighbor_index(dataset, policy.dataset_neighbors)
+        dataset = data_lib.build_neighbor_index(dataset, policy.dataset_neighbors, log=log)
         log(f"neighbour index: the {policy.dataset_neighbors} nearest windows of other demos for each of "
             f"{dataset.num_windows} windows ({time.time() - t0:.1f} s)")
     info = {

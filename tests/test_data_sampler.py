@@ -197,8 +197,36 @@ def test_neighbor_index_is_the_exact_k_nearest_windows_of_other_episodes(block):
     np.testing.assert_array_equal(np.asarray(got.neighbor_window), want)
     np.testing.assert_allclose(np.asarray(got.neighbor_distance), np.take_along_axis(d, want, 1), rtol=1e-5, atol=1e-6)
     assert got.num_neighbors == 5 and np.all(table.lo[want] != table.lo[:, None])
-    # window_features is the batch's obs history flattened (the trainer's positive_space='obs')
-    np.testing.assert_allclose(f[:4], np.asarray(gather_batch(ds, jnp.arange(4), jax.random.PRNGKey(0))["obs"]).reshape(4, -1))
+    # window_features: each window's state-vector history at offset 0, from the host window table
+    hist = np.clip(table.start[:, None] + np.arange(2), table.lo[:, None], table.hi[:, None])
+    np.testing.assert_allclose(f, st.state_obs()[hist].reshape(len(hist), -1), rtol=1e-6)
+
+
+def test_neighbor_index_picks_the_nearest_despite_far_offsets_and_close_pairs():
+    """Features far from 0 with neighbours 1e-3 apart: the matmul expansion alone cancels badly; the
+    centred features and the exact re-rank still find the exact nearest."""
+    from secd_jax.data.sampler import build_neighbor_index, window_features
+
+    st = _random_store(seed=3)
+    obs = {k: 1e3 + 1e-3 * v for k, v in st.obs.items()}
+    st = EpisodeStore(obs=obs, actions=st.actions, episode_ends=st.episode_ends, obs_keys=st.obs_keys)
+    ds = to_device(st, horizon=16, n_obs_steps=2, n_action_steps=8)
+    got = build_neighbor_index(ds, 2)
+    f = np.asarray(window_features(ds), np.float64)
+    table = build_window_table(st.episode_ends, 16, 2, 8)
+    d = np.linalg.norm(f[:, None] - f[None], axis=-1)
+    d[table.lo[:, None] == table.lo[None, :]] = np.inf
+    np.testing.assert_array_equal(np.asarray(got.neighbor_window), np.argsort(d, axis=1, kind="stable")[:, :2])
+
+
+def test_normalising_an_indexed_dataset_is_refused():
+    from secd_jax import normalizer
+    from secd_jax.data.sampler import build_neighbor_index
+
+    st = _random_store()
+    ds = build_neighbor_index(to_device(st, horizon=16, n_obs_steps=2, n_action_steps=8), 2)
+    with pytest.raises(ValueError, match="normalise first"):
+        normalize_dataset(ds, normalizer.fit(st.state_obs()))
 
 
 @pytest.mark.parametrize("offsets", [None, [0, 3, 1, 9]])

@@ -277,7 +277,8 @@ def sample_batch(
     max_offset: int = 0,
     action_start: int = 0,
 ) -> dict[str, Any]:
-    """A random batch: {"obs": [B, n_obs, Do], "actions": [B, H, Da]} (+ "images" if any).
+    """A random batch: {"obs": [B, n_obs, Do], "actions": [B, H, Da]} (+ "images" if any, + the
+    neighbour keys of `gather_windows` if the dataset has an index).
 
     Pure and jittable (batch_size, n_obs_steps, horizon, max_offset, action_start are static); windows
     are drawn uniformly with replacement. n_obs_steps / horizon default to, and must equal, the values
@@ -307,18 +308,26 @@ def window_features(dataset: DeviceDataset) -> jax.Array:
     the points `build_neighbor_index` measures distances between, as the batch's obs flattened are
     (SECDConfig.positive_space='obs')."""
     ids = jnp.arange(dataset.num_windows, dtype=jnp.int32)
-    return gather_windows(dataset, ids)["obs"].reshape(dataset.num_windows, -1).astype(jnp.float32)
+    # the state vector alone: neither the images nor an earlier index are gathered for every window
+    state_only = dataclasses.replace(dataset, images={}, image_keys=(), image_shift=(), neighbor_window=None,
+                                     neighbor_distance=None)
+    return gather_windows(state_only, ids)["obs"].reshape(dataset.num_windows, -1).astype(jnp.float32)
 
 
-def _nearest_of_other_episodes(feats, sq, lo, q, k: int):
+def _nearest_of_other_episodes(feats, sq, lo, q, k: int, candidates: int):
     """q [b] window ids -> ([b, K] ids, [b, K] distances) of their K nearest windows of other episodes
-    (episodes told apart by their first frame `lo`), nearest first."""
-    d2 = sq[q][:, None] + sq[None, :] - 2.0 * feats[q] @ feats.T                  # [b, W]
+    (episodes told apart by their first frame `lo`), nearest first.
+
+    The expansion |q|^2 + |x|^2 - 2 q.x (full float32 matmul precision: the GPU's default TF32 would
+    round the inputs to 10 bits and pick other neighbours) shortlists `candidates` >= K windows; their
+    exact distances pick the K."""
+    prod = jnp.matmul(feats[q], feats.T, precision=jax.lax.Precision.HIGHEST)
+    d2 = sq[q][:, None] + sq[None, :] - 2.0 * prod                              # [b, W]
     d2 = jnp.where(lo[q][:, None] == lo[None, :], jnp.inf, d2)
-    _, ids = jax.lax.top_k(-d2, k)
-    # exact distances of the chosen (the expansion above loses digits for near pairs), re-sorted
+    neg, ids = jax.lax.top_k(-d2, candidates)
     dist = jnp.linalg.norm(feats[ids] - feats[q][:, None], axis=-1)
-    order = jnp.argsort(dist, axis=-1, stable=True)
+    dist = jnp.where(jnp.isinf(neg), jnp.inf, dist)  # a shortlist longer than the other episodes' windows
+    order = jnp.argsort(dist, axis=-1, stable=True)[:, :k]
     return jnp.take_along_axis(ids, order, -1).astype(jnp.int32), jnp.take_along_axis(dist, order, -1)
 
 
@@ -328,9 +337,11 @@ def build_neighbor_index(dataset: DeviceDataset, num_neighbors: int, *, block: i
     Distances are Euclidean between `window_features` (normalise the dataset first, `normalize_dataset`:
     the trainer's space). Windows of the window's own episode are left out: the nearest of those are its
     own next and previous steps, whose chunks are its own shifted by a step, while the point of
-    neighbour positives is how other demonstrations acted in a like situation. Exact brute force on the
-    device, `block` query windows at a time (memory `block * W` floats), O(W^2 F) work: seconds on a GPU
-    for the 2500-demo Cup Place set (~3e5 windows), and it is run once per training run.
+    neighbour positives is how other demonstrations acted in a like situation. Brute force on the
+    device, `block` query windows at a time (memory `block * W` floats), O(W^2 F) work, run once per
+    training run: the 2500-demo Cup Place set's 107k windows (F = 44) took 69 s on a 2-core CPU.
+    The features are centred first and a shortlist of 4K by the matmul expansion is re-ranked by exact
+    distances, so rounding in the expansion does not change the K chosen.
 
     Returns `dataclasses.replace(dataset, neighbor_window [W, K] int32, neighbor_distance [W, K] float32)`,
     nearest first. Raises ValueError if fewer than K windows belong to other episodes than some window's.
@@ -344,14 +355,16 @@ def build_neighbor_index(dataset: DeviceDataset, num_neighbors: int, *, block: i
         raise ValueError(f"num_neighbors = {k} but the largest episode's windows have only {w - int(counts.max())} "
                          f"windows of other episodes ({w} windows in {len(counts)} episodes)")
     feats = window_features(dataset)                                              # [W, F]
+    feats = feats - jnp.mean(feats, axis=0)  # distances unchanged; smaller |x|^2 terms to cancel
     sq = jnp.sum(feats**2, axis=-1)
+    candidates = min(4 * k, w)
     n_blocks = -(-w // block)
     pad = n_blocks * block - w
     q_ids = jnp.pad(jnp.arange(w, dtype=jnp.int32), (0, pad)).reshape(n_blocks, block)
-    search = jax.jit(_nearest_of_other_episodes, static_argnums=4)  # the arrays are arguments, not constants
+    search = jax.jit(_nearest_of_other_episodes, static_argnums=(4, 5))  # the arrays are arguments, not constants
     ids, dists = [], []
     for i in range(n_blocks):
-        a, b = search(feats, sq, dataset.window_lo, q_ids[i], k)
+        a, b = search(feats, sq, dataset.window_lo, q_ids[i], k, candidates)
         ids.append(a)
         dists.append(b)
         if log is not None and (i + 1) % max(1, n_blocks // 10) == 0:
@@ -371,6 +384,9 @@ def normalize_dataset(dataset: DeviceDataset, obs_norm: Any = None, action_norm:
     from secd_jax import normalizer
 
     obs, actions = dataset.obs, dataset.actions
+    if obs_norm is not None and dataset.neighbor_window is not None:
+        raise ValueError("the dataset already has a neighbour index, found in its unnormalised observations: "
+                         "normalise first, then build_neighbor_index")
     if obs_norm is not None:
         obs = jnp.asarray(normalizer.normalize(obs_norm, obs), obs.dtype)
     if action_norm is not None:

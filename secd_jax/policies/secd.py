@@ -128,7 +128,7 @@ class SECDConfig(BackboneFields):
             raise ValueError(f"SECDConfig.positive_space must be one of {POSITIVE_SPACES}; got {self.positive_space!r}")
         if self.neighbor_source not in NEIGHBOR_SOURCES:
             raise ValueError(f"SECDConfig.neighbor_source must be one of {NEIGHBOR_SOURCES}; got {self.neighbor_source!r}")
-        if self.neighbor_source == "dataset" and self.positive_space != "obs":
+        if self.positives == "neighbors" and self.neighbor_source == "dataset" and self.positive_space != "obs":
             raise ValueError("SECDConfig.neighbor_source='dataset' needs positive_space='obs': the index is built once "
                              "before training, and the encoder's embedding moves while the network trains")
 
