@@ -727,9 +727,9 @@ def test_main_end_to_end_on_a_hand_made_checkpoint(cup_demos, tmp_path, capsys):
     (run2 / "metrics.jsonl").write_text(json.dumps(_eval_row(0, [0.0], n=2)) + "\n")
     assert diagnose.main(["--checkpoint", str(ckpt2), "--demos", str(path), *common]) == 0
     pn = json.loads((run2 / "diagnose" / "diagnose.json").read_text())["positive_neighbours"]
-    assert pn["num_positives"] == 2 and pn["batch_size"] == 16 and pn["space"] == "obs"
+    assert pn["num_positives"] == 2 and pn["batch_size"] == 16 and pn["space"] == "obs" and pn["trained_with"] == "batch"
     assert all(np.isfinite(pn[src]["chunk_rms_difference_median"]) for src in ("batch", "dataset", "random"))
-    assert "neighbour positives (P = 2)" in capsys.readouterr().out
+    assert "neighbour positives (P = 2, trained from the batch)" in capsys.readouterr().out
 
 
 def test_env_config_fields_a_demo_file_predates_count_only_when_not_default():
