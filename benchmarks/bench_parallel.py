@@ -98,6 +98,12 @@ def main(argv=None):
     path = pathlib.Path(a.out or pathlib.Path(__file__).parent / "results" / f"parallel_{platform}.json")
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(text + "\n")
+    if not a.out and not cpu:  # a GPU run's headline: what a 1-device mesh costs against today's path
+        from benchmarks import summary
+
+        summary.update([{"name": "train_mesh1_ratio_to_no_mesh", "value": out["cases"]["mesh_1"]["ratio_to_no_mesh"],
+                         "unit": "x (time per step, 1-device mesh / no mesh, same run)",
+                         "device": out["device_kind"], "commit": out["commit"], "source": summary.source_of(path)}])
 
 
 if __name__ == "__main__":

@@ -70,10 +70,12 @@ def bench_train(net: NetworkConfig, seeds: int, steps_per_iter: int, iters: int)
             "samples_per_s_total": steps * seeds * 800 / dt, "ms_per_step_per_seed": dt / steps * 1e3}
 
 
-def bench_eval(task: str, net: NetworkConfig, episodes: int) -> dict:
+def bench_eval(task: str, net: NetworkConfig, episodes: int, env=None) -> dict:
+    """Closed-loop evaluation throughput of `episodes` episodes of `task` (or of the given env, e.g. another
+    physics backend) with the full policy in the loop."""
     import envs
 
-    env = envs.make(task)
+    env = envs.make(task) if env is None else env
     pol = secd.make(SECDConfig(variant="D", network=net), {"state": (env.observation_size,)}, 10)
     params = jax.jit(pol.init)(jax.random.PRNGKey(0))
     d = env.observation_size

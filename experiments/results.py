@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import pathlib
 import subprocess
 import sys
@@ -170,10 +171,12 @@ def unpack_log(log: str | pathlib.Path, out_dir: str | pathlib.Path) -> pathlib.
 
 
 def git_commit(root: str | pathlib.Path = ".") -> str:
+    """HEAD of the checkout at `root`; in a copy without .git (a machine the tree was copied to), the
+    environment's SECD_COMMIT; else 'unknown'."""
     try:
         return subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, check=True).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
-        return "unknown"
+        return os.environ.get("SECD_COMMIT", "").strip() or "unknown"
 
 
 def write(path: str | pathlib.Path, name: str, device: str, commit: str, cells: list[dict], notes: str = "") -> dict:
