@@ -17,8 +17,18 @@ import argparse
 import json
 import os
 import pathlib
+import re
 import sys
 import time
+
+
+def _file_tag(device) -> str:
+    """'cpu', or 'gpu_<chip>' as the other GPU results files are named (gpu_h100, gpu_h200)."""
+    if device.platform == "cpu":
+        return "cpu"
+    kind = getattr(device, "device_kind", "").lower()
+    chip = re.search(r"\b([a-z]\d{2,4}[a-z]?)\b", kind)
+    return f"{device.platform}_{chip.group(1) if chip else re.sub(r'[^a-z0-9]+', '_', kind).strip('_') or 'unknown'}"
 
 
 def _parse(argv):
@@ -95,7 +105,7 @@ def main(argv=None):
                               "compile_plus_first_s": p["compile_plus_first_s"], "first_iter_loss": p["first_loss"]}
     text = json.dumps(out, indent=1)
     print(text)
-    path = pathlib.Path(a.out or pathlib.Path(__file__).parent / "results" / f"parallel_{platform}.json")
+    path = pathlib.Path(a.out or pathlib.Path(__file__).parent / "results" / f"parallel_{_file_tag(jax.devices()[0])}.json")
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(text + "\n")
     if not a.out and not cpu:  # a GPU run's headline: what a 1-device mesh costs against today's path
