@@ -944,7 +944,7 @@ def report(spec: GridSpec, *, out_dir: str | pathlib.Path | None = None, results
     commits = sorted({r["commit"] for r in records}) or [git_commit()]
     rows = table_rows(cells)
     md, csv_path = out / f"{spec.name}.md", out / f"{spec.name}.csv"
-    _io.atomic_write_text(md, markdown(rows, f"grid {spec.name} ({', '.join(devices)})"))
+    _io.atomic_write_text(md, markdown(rows, f"grid {spec.name} ({device or ', '.join(devices)})"))
     _io.atomic_write_text(csv_path, to_csv(rows))
     plot = success_plot(cells, out / f"{spec.name}_success.png")
     run_dirs = [c.run_dir for c in spec.cells() if not c.teacher_only and c.id in {x["grid"]["cell"] for x in cells}]

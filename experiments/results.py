@@ -171,12 +171,16 @@ def unpack_log(log: str | pathlib.Path, out_dir: str | pathlib.Path) -> pathlib.
 
 
 def git_commit(root: str | pathlib.Path = ".") -> str:
-    """HEAD of the checkout at `root`; in a copy without .git (a machine the tree was copied to), the
-    environment's SECD_COMMIT; else 'unknown'."""
+    """The commit the results were made at: the environment's SECD_COMMIT when set (a copy of the tree on
+    another machine, whose .git, if any, need not be the tree's: one seen here held an older HEAD),
+    else HEAD of the checkout at `root`, else 'unknown'."""
+    env = os.environ.get("SECD_COMMIT", "").strip()
+    if env:
+        return env
     try:
         return subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, check=True).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
-        return os.environ.get("SECD_COMMIT", "").strip() or "unknown"
+        return "unknown"
 
 
 def write(path: str | pathlib.Path, name: str, device: str, commit: str, cells: list[dict], notes: str = "") -> dict:

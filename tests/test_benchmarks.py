@@ -139,3 +139,19 @@ def test_bench_policy(tmp_path, results_untouched):
     assert "default" in res["jax"] and all(res["flag_sets"][fs]["accepted"] for fs in res["jax"])
     assert res["jax"]["default"]["train_step"]["float32/im2col/bf16params"]["loss_finite"] is True
     _has_keys(res["ratios"], dict.fromkeys(["note", "summary", "default:sample:float32/xla"]), "ratios")
+
+
+@pytest.mark.mjx
+def test_bench_backends(tmp_path, results_untouched):
+    """The JAX backend's rows only (warp-lang is an optional extra, and slow on the CPU)."""
+    res = _run("bench_backends", tmp_path / "backends.json", "--impls", "jax", "--no-first-use")
+    assert res["device"].startswith("cpu") and res["first_use"] == {}
+    (row,) = _measured_rows(res["expert"])
+    assert (row["task"], row["impl"], row["batch"]) == ("cup_place", "jax", 4)
+    assert 0.0 <= row["episode"]["expert_success"] <= 1.0
+    assert {r["ctrl"] for r in _measured_rows(res["c_mujoco"])} == {"held", "replay"}
+    (pol,) = res["policy"]
+    assert "error" not in pol, pol.get("error")
+    assert pol["env_steps_per_s_scheduled"] > 0
+    sp = res["speedup"]["cup_place"]["jax"]
+    assert sp["over_c"] == pytest.approx(sp["mjx_physics_steps_per_s"] / sp["c_physics_steps_per_s"])

@@ -137,3 +137,22 @@ def test_a_run_killed_before_its_results_still_names_its_demos_from_data_json(tm
     cfg["task"]["demos"] = None
     (run / "config.json").write_text(json.dumps(cfg))
     assert results.cell_from_run(run)["task_config"]["num_demos"] == 200
+
+
+def test_git_commit_prefers_secd_commit_over_a_stale_checkout(tmp_path, monkeypatch):
+    """A tree copied to another machine may carry an older .git (seen on the device machine: results of
+    the tree at 9062e04 stamped with its session's first commit); SECD_COMMIT names the tree itself."""
+    import subprocess
+
+    from experiments.results import git_commit
+
+    subprocess.run(["git", "init", "-q", str(tmp_path)], check=True)
+    subprocess.run(["git", "-C", str(tmp_path), "-c", "user.name=t", "-c", "user.email=t@t", "commit", "-q",
+                    "--allow-empty", "-m", "old"], check=True)
+    head = subprocess.run(["git", "-C", str(tmp_path), "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
+    monkeypatch.delenv("SECD_COMMIT", raising=False)
+    assert git_commit(tmp_path) == head
+    monkeypatch.setenv("SECD_COMMIT", "9062e04abc")
+    assert git_commit(tmp_path) == "9062e04abc"
+    monkeypatch.delenv("SECD_COMMIT")
+    assert git_commit(tmp_path / "nowhere") == "unknown"

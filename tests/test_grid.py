@@ -289,6 +289,7 @@ def test_tiny_grid_runs_is_interrupted_resumes_skips_and_reports_its_cells_numbe
     assert set(cells) == {(c.id, k) for c in (student, teacher) for k in ("train", "delay1")}
     csv_rows = {(r["cell"], r["condition"]): r for r in csv.DictReader(open(spec_dir(teacher).parent / "report" / "tiny.csv"))}
     md = (spec_dir(teacher).parent / "report" / "tiny.md").read_text()
+    assert md.startswith("### grid tiny (test CPU)")  # the table's title names the --device given, like the file
     for c in (student, teacher):
         res = json.loads((spec_dir(c) / "results.json").read_text())
         train = cells[(c.id, "train")]
