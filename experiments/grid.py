@@ -799,48 +799,63 @@ def report_cells(spec: GridSpec) -> list[dict[str, Any]]:
         run_dir = pathlib.Path(cell.run_dir)
         res = _results(run_dir)
         task = cell.task or res["task"]
-        base = results_lib.cell_from_run(run_dir, task=task, method=cell.method)
-        episodes = base["episodes"]
-        best = [p["best"] for p in base["per_seed"]]
-        rate, ci = stats.pooled_interval([round(b * episodes) for b in best], [episodes] * len(best))
-        base.update(nfe=res["nfe"], pooled_best=rate, pooled_best_ci95=list(ci),
-                    final_five_mean=_mean_std([p["final_five_mean"] for p in base["per_seed"]])[0],
-                    final_five_std=_mean_std([p["final_five_mean"] for p in base["per_seed"]])[1],
-                    grid={"cell": cell.id, "coords": dict(cell.coords), "condition": "train"})
-        out.append(base)
-        for cond in spec.conditions(cell):
-            if not st["conditions"].get(cond.name):
-                continue
-            doc = json.loads(condition_path(cell, cond).read_text())
-            per = doc["per_seed"]
-            rates = [r["success_rate"] for r in per]
-            rate, ci = stats.pooled_interval([r["successes"] for r in per], [r["episodes"] for r in per])
-            mean, std = _mean_std(rates)
-            ev = {k: doc["eval"][k] for k in ("n_execute", "inference_delay", "episode_length", "seed")}
-            ev["inference_delay"] = doc.get("inference_delay", ev["inference_delay"])  # converted from a latency
-            if doc.get("latency"):
-                ev["latency"] = doc["latency"]
-            cups = {}
-            if all("cups_active" in r for r in per):  # the conveyor: per-cup success pooled over seeds
-                c_rate, c_ci = stats.pooled_interval([r["cups_delivered"] for r in per], [r["cups_active"] for r in per])
-                cups = {"cups_delivered_pooled": c_rate, "cups_delivered_ci95": list(c_ci)}
-                if all("pair_successes" in r for r in per):  # pair-level success: both cups of a pair retrieved
-                    p_rate, p_ci = stats.pooled_interval([r["pair_successes"] for r in per],
-                                                         [r["pair_episodes"] for r in per])
-                    cups.update(pair_success_pooled=p_rate, pair_success_ci95=list(p_ci))
-            out.append({
-                **cups,
-                "task": task, "method": cell.method, "seeds": len(per), "episodes": int(per[0]["episodes"]),
-                "steps": int(doc["step"]),
-                "per_seed": [{"best": r["success_rate"], "best_step": int(doc["step"]), "best_ci95": r["success_ci95"],
-                              "final_five_mean": r["success_rate"], "curve": [[int(doc["step"]), r["success_rate"]]]}
-                             for r in per],
-                "best_mean": mean, "best_std": std, "final_five_mean": mean, "final_five_std": std,
-                "eval": {**ev, "condition": cond.name, "overrides": list(cond.overrides), "env": doc["env"]},
-                "nfe": res["nfe"], "pooled_best": rate, "pooled_best_ci95": list(ci),
-                "grid": {"cell": cell.id, "coords": dict(cell.coords), "condition": cond.name,
-                         "checkpoint": "best.npz"},
-            })
+        # a swept cell (train.sweep among its overrides) reports one row per value combination
+        groups = results_lib.sweep_groups(json.loads((run_dir / "config.json").read_text()))
+        for (values, members), base in zip(groups, results_lib.cells_from_run(run_dir, task=task, method=cell.method)):
+            label = cell.id + ("" if not values else "[" + ",".join(f"{k.split('.', 1)[1]}={v}" for k, v in values.items()) + "]")
+            episodes = base["episodes"]
+            best = [p["best"] for p in base["per_seed"]]
+            rate, ci = stats.pooled_interval([round(b * episodes) for b in best], [episodes] * len(best))
+            base.update(nfe=res["nfe"], pooled_best=rate, pooled_best_ci95=list(ci),
+                        final_five_mean=_mean_std([p["final_five_mean"] for p in base["per_seed"]])[0],
+                        final_five_std=_mean_std([p["final_five_mean"] for p in base["per_seed"]])[1],
+                        grid={"cell": label, "coords": dict(cell.coords), "condition": "train",
+                              **({"cell_id": cell.id, "sweep_values": values} if values else {})})
+            out.append(base)
+            out.extend(_condition_cells(spec, cell, st, task, res, label, values, members))
+    return out
+
+
+def _condition_cells(spec, cell, st, task, res, label, values, members) -> list[dict[str, Any]]:
+    """The cells of `cell`'s evaluated conditions over best.npz, for its `members` (a sweep's value
+    combination `values`, or every seed)."""
+    from secd_jax import stats
+
+    out = []
+    for cond in spec.conditions(cell):
+        if not st["conditions"].get(cond.name):
+            continue
+        doc = json.loads(condition_path(cell, cond).read_text())
+        per = [doc["per_seed"][m] for m in members]
+        rates = [r["success_rate"] for r in per]
+        rate, ci = stats.pooled_interval([r["successes"] for r in per], [r["episodes"] for r in per])
+        mean, std = _mean_std(rates)
+        ev = {k: doc["eval"][k] for k in ("n_execute", "inference_delay", "episode_length", "seed")}
+        ev["inference_delay"] = doc.get("inference_delay", ev["inference_delay"])  # converted from a latency
+        if doc.get("latency"):
+            ev["latency"] = doc["latency"]
+        cups = {}
+        if all("cups_active" in r for r in per):  # the conveyor: per-cup success pooled over seeds
+            c_rate, c_ci = stats.pooled_interval([r["cups_delivered"] for r in per], [r["cups_active"] for r in per])
+            cups = {"cups_delivered_pooled": c_rate, "cups_delivered_ci95": list(c_ci)}
+            if all("pair_successes" in r for r in per):  # pair-level success: both cups of a pair retrieved
+                p_rate, p_ci = stats.pooled_interval([r["pair_successes"] for r in per],
+                                                     [r["pair_episodes"] for r in per])
+                cups.update(pair_success_pooled=p_rate, pair_success_ci95=list(p_ci))
+        out.append({
+            **cups,
+            "task": task, "method": cell.method, "seeds": len(per), "episodes": int(per[0]["episodes"]),
+            "steps": int(doc["step"]),
+            "per_seed": [{"best": r["success_rate"], "best_step": int(doc["step"]), "best_ci95": r["success_ci95"],
+                          "final_five_mean": r["success_rate"], "curve": [[int(doc["step"]), r["success_rate"]]]}
+                         for r in per],
+            "best_mean": mean, "best_std": std, "final_five_mean": mean, "final_five_std": std,
+            "eval": {**ev, "condition": cond.name, "overrides": list(cond.overrides), "env": doc["env"]},
+            "nfe": res["nfe"], "pooled_best": rate, "pooled_best_ci95": list(ci),
+            "grid": {"cell": label, "coords": dict(cell.coords), "condition": cond.name,
+                     "checkpoint": "best.npz", **({"cell_id": cell.id, "sweep_values": values} if values else {})},
+            **({"sweep_values": values} if values else {}),
+        })
     return out
 
 
@@ -947,7 +962,7 @@ def report(spec: GridSpec, *, out_dir: str | pathlib.Path | None = None, results
     _io.atomic_write_text(md, markdown(rows, f"grid {spec.name} ({device or ', '.join(devices)})"))
     _io.atomic_write_text(csv_path, to_csv(rows))
     plot = success_plot(cells, out / f"{spec.name}_success.png")
-    run_dirs = [c.run_dir for c in spec.cells() if not c.teacher_only and c.id in {x["grid"]["cell"] for x in cells}]
+    run_dirs = [c.run_dir for c in spec.cells() if not c.teacher_only and c.id in {x["grid"].get("cell_id", x["grid"]["cell"]) for x in cells}]
     curves = diagnose.learning_curves(run_dirs, out / f"{spec.name}_curves.png")
     results_path = pathlib.Path(results_path) if results_path else spec.results_path
     notes = f"written by `secd grid report` from {spec.out_dir}; cells ran at commit(s) {', '.join(commits)}"

@@ -51,16 +51,46 @@ def _eval_rows(run_dir: pathlib.Path) -> list[dict]:
     return sorted(rows, key=lambda r: r["step"])
 
 
-def cell_from_run(run_dir: str | pathlib.Path, *, task: str | None = None, method: str | None = None) -> dict[str, Any]:
-    """One results cell from a run directory (config.json + metrics.jsonl)."""
+def sweep_groups(cfg: dict) -> list[tuple[dict[str, Any], list[int]]]:
+    """[(values {name: value}, member indices)] of a saved run config: one group per value combination
+    of its train.sweep (`secd_jax.sweep`, members value-major), or [({}, all seeds)] for a run without."""
+    from secd_jax import sweep as sweep_lib
+
+    seeds = int(cfg["train"].get("seeds", 1))
+    axes = cfg["train"].get("sweep") or ()
+    if not axes:
+        return [({}, list(range(seeds)))]
+    sw = sweep_lib.Sweep.parse({name: values for name, values in axes})
+    return [(combo, list(range(i * seeds, (i + 1) * seeds))) for i, combo in enumerate(sw.combinations())]
+
+
+def cells_from_run(run_dir: str | pathlib.Path, *, task: str | None = None, method: str | None = None) -> list[dict[str, Any]]:
+    """The results cells of a run directory: one, or one per value combination of a swept run (each
+    over its own members, its swept policy values among its settings, 'sweep_values' naming them)."""
+    run_dir = pathlib.Path(run_dir)
+    if not (run_dir / "config.json").exists():
+        raise ValueError(f"{run_dir} has no config.json: not a run directory")
+    cfg = json.loads((run_dir / "config.json").read_text())
+    return [cell_from_run(run_dir, task=task, method=method, members=idx if values else None, sweep_values=values or None)
+            for values, idx in sweep_groups(cfg)]
+
+
+def cell_from_run(run_dir: str | pathlib.Path, *, task: str | None = None, method: str | None = None,
+                  members: Sequence[int] | None = None, sweep_values: dict | None = None) -> dict[str, Any]:
+    """One results cell from a run directory (config.json + metrics.jsonl). members: the trained
+    models it reports (default every seed); sweep_values: the swept values they were trained with."""
     run_dir = pathlib.Path(run_dir)
     rows = _eval_rows(run_dir)
     if not (run_dir / "config.json").exists():
         raise ValueError(f"{run_dir} has no config.json: not a run directory")
     cfg = json.loads((run_dir / "config.json").read_text())
-    seeds = len(rows[0]["per_seed"])
+    if cfg["train"].get("sweep") and members is None:
+        raise ValueError(f"{run_dir} is a swept run (train.sweep): its members train different values; read it "
+                         "with cells_from_run, one cell per value combination")
+    members = list(range(len(rows[0]["per_seed"]))) if members is None else list(members)
+    seeds = len(members)
     per_seed = []
-    for s in range(seeds):
+    for s in members:
         evals = [r["per_seed"][s] for r in rows]
         curve = [[int(r["step"]), float(e["success_rate"])] for r, e in zip(rows, evals)]
         report = stats.training_report(evals)  # the same best / final-5 numbers the trainer reports
@@ -83,7 +113,7 @@ def cell_from_run(run_dir: str | pathlib.Path, *, task: str | None = None, metho
         "task": task or cfg["task"]["name"],
         "method": method or cfg["policy_name"],
         "seeds": seeds,
-        "episodes": int(rows[0]["per_seed"][0]["episodes"]),
+        "episodes": int(rows[0]["per_seed"][members[0]]["episodes"]),
         "steps": int(rows[-1]["step"]),
         "per_seed": per_seed,
         "best_mean": across["mean"],
@@ -93,7 +123,9 @@ def cell_from_run(run_dir: str | pathlib.Path, *, task: str | None = None, metho
         "task_config": task_config,
         "data": data,
         "network": (cfg["policy"].get("network") or cfg["policy"].get("teacher", {}).get("network") or {}).get("down_dims"),
-        "policy_settings": policy_settings(cfg),
+        "policy_settings": {**policy_settings(cfg), **{k[len("policy."):]: v for k, v in (sweep_values or {}).items()
+                                                       if k.startswith("policy.")}},
+        **({"sweep_values": dict(sweep_values)} if sweep_values else {}),
     }
 
 
@@ -125,6 +157,7 @@ def policy_settings(cfg: dict) -> dict[str, Any]:
 def _settings_text(cell: dict) -> str:
     """The table's settings column: the policy's non-default fields and the number of demos."""
     parts = [f"{k}={v}" for k, v in (cell.get("policy_settings") or {}).items()]
+    parts += [f"{k[len('train.'):]}={v}" for k, v in (cell.get("sweep_values") or {}).items() if k.startswith("train.")]
     episodes = (cell.get("data") or {}).get("episodes")
     if episodes is not None:
         parts.append(f"{episodes} demos")
@@ -262,7 +295,7 @@ def main(argv: list[str] | None = None) -> int:
                 parts = spec.split(":", 2)
                 if len(parts) != 3:
                     raise ValueError(f"--cell must be TASK:METHOD:RUN_DIR; got {spec!r}")
-                cells.append(cell_from_run(parts[2], task=parts[0], method=parts[1]))
+                cells.extend(cells_from_run(parts[2], task=parts[0], method=parts[1]))
             write(a.out, a.name, a.device, a.commit or git_commit(), cells, a.notes)
             print(markdown_table(load([a.out])))
         elif a.cmd == "unpack":

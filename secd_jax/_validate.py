@@ -20,6 +20,15 @@ def is_traced(x: Any) -> bool:
     return isinstance(x, jax.core.Tracer)
 
 
+def check_hparam(name: str, value: Any, **bounds) -> Any:
+    """`check_float` for a hyperparameter a sweep may trace (`secd_jax.sweep`): a traced value passes
+    unchanged (each swept value was validated on the host, through its config), a concrete one is
+    checked against `bounds` and returned as a float."""
+    if is_traced(value):
+        return value
+    return check_float(name, value, **bounds)
+
+
 def check_finite(name: str, x: Any) -> None:
     """Raise ValueError if a concrete array holds NaN or inf."""
     if x is None or is_traced(x):

@@ -13,7 +13,7 @@ import jax.numpy as jnp
 
 from secd_jax import clock as clock_lib
 from secd_jax import curve as curve_lib
-from secd_jax._validate import check_finite, check_float, check_int, check_ndim
+from secd_jax._validate import check_finite, check_float, check_hparam, check_int, check_ndim
 
 _TINY = 1e-12
 
@@ -38,7 +38,7 @@ def _validate_actions(actions, eps):
 def progress_targets(actions: jax.Array, eps: float, eta: float) -> jax.Array:
     """phi* `[..., H]` from a normalised expert chunk `[..., H, Da]` (Eq. 7-8)."""
     horizon, eps = _validate_actions(actions, eps)
-    eta = check_float("eta", eta, low=0.0)
+    eta = check_hparam("eta", eta, low=0.0)  # traced when a sweep maps it
     actions = jnp.asarray(actions)
     speed = _safe_norm(jnp.diff(actions, axis=-2), axis=-1)  # r_h [..., H-1]
     mass = speed + eta

@@ -107,8 +107,8 @@ def cmd_eval(argv: list[str]) -> int:
     arrays, meta = checkpoint.load(path)
     # eval.* and the env settings that keep the observation and action shapes (checked by building the env)
     cfg = experiment.eval_config(config_lib.from_dict(meta["config"]), _split_overrides(rest))
-    if not 0 <= args.seed_index < cfg.train.seeds:
-        raise SystemExit(f"secd eval: --seed-index must lie in [0, {cfg.train.seeds - 1}]")
+    if not 0 <= args.seed_index < cfg.train.members:
+        raise SystemExit(f"secd eval: --seed-index must lie in [0, {cfg.train.members - 1}]")
     # The run's own normalisers travel inside the checkpoint: no demonstrations file is read here.
     # Every seed through the ONE program the trainer's evaluator compiles (evaluate.over_seeds), then the
     # asked-for seed: MJX rollouts are chaotic, so a differently batched program (one seed alone) rounds

@@ -323,6 +323,8 @@ def _coerce(name: str, current: Any, value: Any) -> Any:
             return float(value)
         raise ValueError(f"{name} must be a number; got {value!r}")
     if isinstance(current, tuple):
+        if isinstance(value, dict):  # a {key: value} setting stored as pairs (train.sweep, train.lr_groups)
+            return tuple((k, tuple(v) if isinstance(v, list) else v) for k, v in value.items())
         if isinstance(value, (list, tuple)):
             return tuple(tuple(v) if isinstance(v, list) else v for v in value)
         raise ValueError(f"{name} must be a list like [1, 2]; got {value!r}")

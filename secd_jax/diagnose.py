@@ -1499,8 +1499,8 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit(f"secd diagnose: no checkpoint at {path} (needs {path.name} and {path.with_suffix('.json').name})")
     arrays, meta = checkpoint.load(path)
     cfg = config_lib.from_dict(meta["config"])
-    if not 0 <= a.seed_index < cfg.train.seeds:
-        raise SystemExit(f"secd diagnose: --seed-index must lie in [0, {cfg.train.seeds - 1}]")
+    if not 0 <= a.seed_index < cfg.train.members:
+        raise SystemExit(f"secd diagnose: --seed-index must lie in [0, {cfg.train.members - 1}]")
     run_dir = path.parent
     out_dir = pathlib.Path(a.out) if a.out else run_dir / "diagnose"
     out_dir.mkdir(parents=True, exist_ok=True)

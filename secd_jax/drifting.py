@@ -14,7 +14,7 @@ from typing import Mapping, Sequence
 import jax
 import jax.numpy as jnp
 
-from secd_jax._validate import check_finite, check_float, check_ndim
+from secd_jax._validate import check_finite, check_float, check_hparam, check_ndim
 
 DEFAULT_TEMPERATURES = (0.02, 0.05, 0.2)
 _DIST_FLOOR = 1e-8  # squared-distance floor inside the sqrt
@@ -123,7 +123,7 @@ def _validate(x, y_pos, y_neg, temperatures, per_timestep):
     if not isinstance(temperatures, Sequence) or len(temperatures) == 0:
         raise ValueError(f"temperatures must be a non-empty sequence of positive numbers; got {temperatures!r}")
     for tau in temperatures:
-        check_float("temperatures", tau, low=0.0, low_inclusive=False)
+        check_hparam("temperatures", tau, low=0.0, low_inclusive=False)
 
 
 def drifting_loss(
@@ -159,9 +159,9 @@ def drifting_loss(
       `drift` V (shape of x) and `group_loss` `[B]` (mean of V^2 over K and D).
     """
     _validate(x, y_pos, y_neg, temperatures, per_timestep)
-    check_float("affinity_floor", affinity_floor, low=0.0)
-    affinity_floor = float(affinity_floor)
-    temperatures = tuple(float(t) for t in temperatures)
+    # Traced when a sweep maps them (secd_jax.sweep); concrete values become Python floats as before.
+    affinity_floor = check_hparam("affinity_floor", affinity_floor, low=0.0)
+    temperatures = tuple(check_hparam("temperatures", t, low=0.0, low_inclusive=False) for t in temperatures)
     x = jnp.asarray(x)
     if per_timestep:
         def one_step(xh, yph, ynh):

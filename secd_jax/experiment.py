@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from secd_jax import (_io, checkpoint, config as config_lib, data as data_lib, evaluate, latency, media, normalizer,
-                      parallel, progress, stats, train)
+                      parallel, progress, stats, sweep as sweep_lib, train)
 from secd_jax.policies import registry
 from secd_jax.policies.base import Distilled, backbone_config, backbone_fields
 
@@ -257,8 +257,8 @@ def prepare_eval(cfg: config_lib.ExperimentConfig, normalizers: dict) -> Prepare
 def trained_policy(cfg: config_lib.ExperimentConfig, arrays, *, seed_index: int = 0, where: str = "checkpoint"):
     """(Prepared for evaluation, EMA params of seed `seed_index`) of a checkpoint's arrays
     (`checkpoint.load`), with the run's own normalisers: what `secd eval` and `secd diagnose` evaluate."""
-    if not 0 <= seed_index < cfg.train.seeds:
-        raise ValueError(f"seed index must lie in [0, {cfg.train.seeds - 1}]; got {seed_index}")
+    if not 0 <= seed_index < cfg.train.members:
+        raise ValueError(f"seed index must lie in [0, {cfg.train.members - 1}]; got {seed_index}")
     prep, params = trained_policies(cfg, arrays, where=where)
     return prep, jax.tree.map(lambda x: x[seed_index], params)
 
@@ -507,13 +507,18 @@ def run(cfg: config_lib.ExperimentConfig) -> dict[str, Any]:
         # the data provenance now, not only in results.json at the end: a run killed before it finishes
         # still names the demonstrations it learned from (experiments.results reads it)
         _io.atomic_write_text(run_dir / "data.json", json.dumps(info, indent=1, default=str) + "\n")
+    swept = None
+    if cfg.train.sweep:  # refused before anything trains: fields the method cannot trace, bad values
+        swept = sweep_lib.check(sweep_lib.Sweep(cfg.train.sweep), policy)
     log(f"{policy.name}: {info['train_episodes']} train / {info['val_episodes']} val episodes, "
-        f"{info['frames']} frames; {cfg.train.seeds} seed(s), {cfg.train.steps} steps of batch {cfg.train.batch_size}"
+        f"{info['frames']} frames; {cfg.train.seeds} seed(s)"
+        + ("" if swept is None else f" x {swept.num_values} swept value combination(s) = {cfg.train.members} models")
+        + f", {cfg.train.steps} steps of batch {cfg.train.batch_size}"
         + ("" if restored is None else " (normalisers restored from the checkpoint)"))
 
     tcfg = cfg.train
     sampler = lambda data, key: data_lib.sample_batch(data, key, tcfg.batch_size, max_offset=tcfg.max_offset)
-    history: list[list[dict]] = [[] for _ in range(tcfg.seeds)]
+    history: list[list[dict]] = [[] for _ in range(tcfg.members)]
     if previous is None:
         state = train.init_states(policy, tcfg, jax.random.PRNGKey(cfg.run.seed))
     else:
@@ -532,9 +537,9 @@ def run(cfg: config_lib.ExperimentConfig) -> dict[str, Any]:
     metrics_log = progress.MetricsLog(
         run_dir / "metrics.jsonl" if main else pathlib.Path(os.devnull), every=cfg.run.log_every,
         append=previous is not None,
-        board_dirs=[run_dir / "tensorboard" / f"seed_{s}" for s in range(tcfg.seeds)] if cfg.run.tensorboard and main else ())
+        board_dirs=[run_dir / "tensorboard" / f"seed_{s}" for s in range(tcfg.members)] if cfg.run.tensorboard and main else ())
     evaluator = progress.Evaluator(lambda st: evaluate_seeds(prep, seeds_rollout, st.ema.params, eval_keys),
-                                   tcfg.seeds, every=cfg.run.eval_every, metrics_log=metrics_log, log=log,
+                                   tcfg.members, every=cfg.run.eval_every, metrics_log=metrics_log, log=log,
                                    history=history)
     callback = progress.compose(
         tcfg.steps_per_iter, tcfg.steps,
@@ -567,6 +572,8 @@ def run(cfg: config_lib.ExperimentConfig) -> dict[str, Any]:
         "final_eval": [h[-1] for h in history],
         "device": str(jax.devices()[0]),
     }
+    if swept is not None:  # per_seed is per member; across_seeds then mixes values: per_value does not
+        results["sweep"] = sweep_lib.results_by_value(swept, tcfg.seeds, per_seed)
     if not main:
         return results
     if cfg.run.videos:

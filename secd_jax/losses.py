@@ -17,6 +17,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from secd_jax import _validate as V
 from secd_jax import alignment, clock, curve, drifting
 
 
@@ -37,6 +38,21 @@ def curve_loss(curve_samples: jax.Array, curve_star: jax.Array) -> jax.Array:
     return jnp.mean((curve_samples - jax.lax.stop_gradient(curve_star)) ** 2)
 
 
+def _positive_temperature(temperature):
+    """T > 0, or a traced T (a sweep maps it: `secd_jax.sweep`)."""
+    if V.is_traced(temperature):
+        return temperature
+    if not temperature > 0:
+        raise ValueError(f"temperature must be > 0; got {temperature}")
+    return temperature
+
+
+def _term_on(weight) -> bool:
+    """Whether a weighted term enters the program: a concrete weight when > 0, a traced (swept) weight
+    always, since its value is only known inside the program (0 then multiplies the term away)."""
+    return V.is_traced(weight) or weight > 0
+
+
 def neighbor_weights(distance: jax.Array, temperature: float) -> jax.Array:
     """`[B, P]` drifting weights of the paired chunk (column 0, weight 1) and of P-1 neighbours at
     observation distances `distance` `[B, P-1]` (>= 0). The kernel (the one place it is written):
@@ -46,8 +62,7 @@ def neighbor_weights(distance: jax.Array, temperature: float) -> jax.Array:
     (global, like the estimator's S), so the temperature T > 0 is unitless and means the same in any
     distance space; all-equal observations (dbar = 0) give every weight 1. No gradient flows through it.
     """
-    if not temperature > 0:
-        raise ValueError(f"temperature must be > 0; got {temperature}")
+    temperature = _positive_temperature(temperature)
     dist = jax.lax.stop_gradient(jnp.asarray(distance, jnp.float32))
     ones = jnp.ones(dist.shape[:1] + (1,), jnp.float32)
     if dist.shape[1] == 0:
@@ -78,8 +93,7 @@ def neighbor_positives(features: jax.Array, chunks: jax.Array, num_positives: in
         raise ValueError(f"features must have shape [B, F] with B = {b}; got {list(features.shape)}")
     if not 1 <= num_positives <= b:
         raise ValueError(f"num_positives must lie in [1, batch size {b}]; got {num_positives}")
-    if not temperature > 0:
-        raise ValueError(f"temperature must be > 0; got {temperature}")
+    temperature = _positive_temperature(temperature)
     self_index = jnp.arange(b)[:, None]
     if num_positives == 1:
         return chunks[:, None], jnp.ones((b, 1), jnp.float32), self_index
@@ -183,15 +197,16 @@ def secd_objective(
     }
     zero = jnp.zeros((), jnp.float32)
     l_clock, l_curve = zero, zero
-    need_targets = (lambda_clock > 0 and phi is not None) or lambda_curve > 0
+    clock_on, curve_on = _term_on(lambda_clock) and phi is not None, _term_on(lambda_curve)
+    need_targets = clock_on or curve_on
     if need_targets:
         if uniform_clock:
             phi_star = jnp.broadcast_to(clock.uniform_nodes(h, expert.dtype), (b, h))
         else:
             phi_star = jax.lax.stop_gradient(alignment.progress_targets(expert, eps, eta))  # [B, H]
-    if lambda_clock > 0 and phi is not None:
+    if clock_on:
         l_clock = clock_loss(phi, phi_star[:, None, :])
-    if lambda_curve > 0:
+    if curve_on:
         if coeffs is None:
             raise ValueError("coeffs [B, K, L, Da] are needed when lambda_curve > 0")
         j = h if num_curve_samples is None else num_curve_samples

@@ -4,6 +4,8 @@ host iteration, with a thin host loop for logging, evaluation and checkpoints.
     step:       (TrainState, batch) -> (TrainState, metrics)
     iteration:  lax.scan of `steps_per_iter` steps; each draws its batch on the device from `data`
     seeds:      `jax.vmap(iteration, in_axes=(0, None))` trains N seeds in one compiled program
+    sweeps:     `jax.vmap(iteration, in_axes=(0, None, 0))` with per-member traced hyperparameters
+                (`secd_jax.sweep`): values x seeds in one compiled program
 
 `train_state = init_state(policy, cfg, key)` is a pure function of its key, so a run is a pure function
 of (config, key, data). The update is skipped (and counted) when the loss or any gradient is not finite.
@@ -44,6 +46,10 @@ class TrainConfig:
       int, or 'auto' = every device, of every process when run.coordinator joins several); 1 = one
       device, the path every run took before it.
       batch_size must be a multiple of it. The result equals the 1-device run to float rounding.
+    sweep: hyperparameter axes traced in the same program (`secd_jax.sweep`): {'policy.<field>' |
+      'train.lr_scale': [values]}, stored as ((name, (values...)), ...); () = no sweep. The trained axis
+      then holds `members` = (value combinations) x seeds, value-major (member m: combination m // seeds,
+      seed m % seeds).
     """
 
     steps: int = 100_000
@@ -62,6 +68,7 @@ class TrainConfig:
     max_offset: int = 0
     seeds: int = 1
     devices: int | str = 1
+    sweep: Any = ()
 
     def __post_init__(self):
         V.check_int("TrainConfig.steps", self.steps, min_value=1)
@@ -80,9 +87,27 @@ class TrainConfig:
         object.__setattr__(self, "betas", tuple(self.betas))
         groups = self.lr_groups.items() if isinstance(self.lr_groups, Mapping) else self.lr_groups
         object.__setattr__(self, "lr_groups", tuple(sorted((str(k), float(v)) for k, v in groups)))
+        if self.sweep:
+            from secd_jax import sweep as sweep_lib  # names and value lists; the policy checks the rest
+
+            try:
+                axes = sweep_lib.Sweep.parse(dict(self.sweep) if not isinstance(self.sweep, Mapping) else self.sweep).axes
+            except (TypeError, ValueError) as exc:
+                raise ValueError(f"TrainConfig.sweep: {exc}") from None
+            object.__setattr__(self, "sweep", axes)
+        else:
+            object.__setattr__(self, "sweep", ())
         # Build once so bad optimiser / EMA values fail here, naming TrainConfig's fields.
         self.adamw()
         self.ema()
+
+    @property
+    def members(self) -> int:
+        """Models trained side by side: seeds x the sweep's value combinations (seeds without a sweep)."""
+        n = 1
+        for _, values in self.sweep:
+            n *= len(values)
+        return self.seeds * n
 
     def adamw(self) -> optim.AdamWConfig:
         groups = dict(self.lr_groups)
@@ -136,23 +161,40 @@ def _all_finite(tree) -> jax.Array:
     return jnp.all(jnp.isfinite(jnp.concatenate([jnp.ravel(x) for x in leaves])))
 
 
+LR_SCALE = "lr_scale"  # the trainer's own traced hyperparameter: a factor on every group's learning rate
+
+
 def make_step(policy: Policy, cfg: TrainConfig, *, axis_name: str | None = None) -> Callable:
-    """(state, batch) -> (state, metrics): one guarded AdamW + EMA update.
+    """(state, batch[, hparams]) -> (state, metrics): one guarded AdamW + EMA update.
 
     With `axis_name` (inside shard_map over a 'data' axis) gradients and metrics are averaged over the
-    axis, so every replica applies the same update.
+    axis, so every replica applies the same update. hparams: a sweep member's traced values
+    (`secd_jax.sweep`): 'lr_scale' multiplies the learning-rate schedule, the other keys (the policy's
+    `Policy.hparams` fields) go to its loss; None or {} is the unswept program.
     """
     adamw, ema_cfg = cfg.adamw(), cfg.ema()
-    loss_and_grad = jax.value_and_grad(policy.loss_fn, has_aux=True)
 
-    def step(state: TrainState, batch: Mapping[str, Any]):
+    def loss_with(params, batch, key, loss_hp):
+        return policy.loss_fn(params, batch, key, loss_hp) if loss_hp else policy.loss_fn(params, batch, key)
+
+    loss_and_grad = jax.value_and_grad(loss_with, has_aux=True)
+
+    def step(state: TrainState, batch: Mapping[str, Any], hparams: Mapping[str, Any] | None = None):
+        hp = dict(hparams or {})
+        lr_factor = hp.pop(LR_SCALE, None)
+        unknown = sorted(set(hp) - set(policy.hparams))
+        if unknown:
+            raise ValueError(f"{policy.name} traces only {list(policy.hparams) + [LR_SCALE]}; got {unknown}")
         key, loss_key = jax.random.split(state.key)
-        (loss, metrics), grads = loss_and_grad(state.params, batch, loss_key)
+        (loss, metrics), grads = loss_and_grad(state.params, batch, loss_key, hp)
         if axis_name is not None:
             grads = jax.lax.pmean(grads, axis_name)
             loss, metrics = jax.lax.pmean((loss, metrics), axis_name)
         finite = jnp.isfinite(loss) & _all_finite(grads)
-        new_params, new_opt, info = optim.update(grads, state.opt, state.params, adamw, cfg.lr_scale(state.opt.count))
+        scale = cfg.lr_scale(state.opt.count)
+        if lr_factor is not None:
+            scale = scale * lr_factor
+        new_params, new_opt, info = optim.update(grads, state.opt, state.params, adamw, scale)
         new_ema = ema_lib.update(state.ema, new_params, ema_cfg)
         keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(finite, a, b), new, old)
         state = TrainState(
@@ -170,17 +212,19 @@ def make_step(policy: Policy, cfg: TrainConfig, *, axis_name: str | None = None)
 
 
 def make_iteration(policy: Policy, cfg: TrainConfig, sampler: Callable[[Any, jax.Array], Mapping[str, Any]]):
-    """(state, data) -> (state, metrics `[steps_per_iter]`): `steps_per_iter` steps in one `lax.scan`.
+    """(state, data[, hparams]) -> (state, metrics `[steps_per_iter]`): `steps_per_iter` steps in one
+    `lax.scan`.
 
     sampler(data, key) -> batch draws a batch on the device (e.g. `secd_jax.data.sample_batch`); `data`
-    is an argument (not a closure constant) so large datasets are not baked into the program.
+    is an argument (not a closure constant) so large datasets are not baked into the program. hparams:
+    as `make_step`, the same for every step of the iteration.
     """
     step = make_step(policy, cfg)
 
-    def iteration(state: TrainState, data: Any):
+    def iteration(state: TrainState, data: Any, hparams: Mapping[str, Any] | None = None):
         def body(s, _):
             batch_key = jax.random.fold_in(s.key, 0x5EED)
-            return step(s, sampler(data, batch_key))
+            return step(s, sampler(data, batch_key), hparams)
 
         return jax.lax.scan(body, state, None, length=cfg.steps_per_iter)
 
@@ -194,22 +238,30 @@ def summarize(metrics: Mapping[str, jax.Array], *, seed_axis: bool = False) -> d
 
 
 # ------------------------------------------------------------------------------------------ host loop
-def init_states(policy: Policy, cfg: TrainConfig, root_key: jax.Array) -> TrainState:
-    """`cfg.seeds` states stacked on a leading seed axis; seed s uses fold_in(root_key, s)."""
-    keys = jax.vmap(lambda s: jax.random.fold_in(root_key, s))(jnp.arange(cfg.seeds))
+def init_states(policy: Policy, cfg: TrainConfig, root_key: jax.Array, seed_index=None) -> TrainState:
+    """`cfg.members` states (`cfg.seeds` without a sweep) stacked on a leading axis; seed s uses
+    fold_in(root_key, s). A sweep's members repeat the seeds 0..S-1 per value combination, so member
+    (values v, seed s) starts exactly as seed s of an unswept run. seed_index: `[M]` the seed of each
+    slot instead."""
+    seeds = jnp.arange(cfg.members) % cfg.seeds if seed_index is None else jnp.asarray(seed_index, jnp.int32)
+    keys = jax.vmap(lambda s: jax.random.fold_in(root_key, s))(seeds)
     return jax.jit(jax.vmap(lambda k: init_state(policy, cfg, k)))(keys)
 
 
-def make_seeded_iteration(policy: Policy, cfg: TrainConfig, sampler: Callable, mesh=None) -> Callable:
+def make_seeded_iteration(policy: Policy, cfg: TrainConfig, sampler: Callable, mesh=None, *,
+                          swept: bool = False) -> Callable:
     """jit(vmap(iteration)) over the seed axis; the data is shared; the input state buffer is donated.
     With a device mesh (`parallel.make_mesh`) every sampled batch is split over its 'data' axis; the
-    state and data passed in should then be replicated on it (`parallel.replicate`)."""
+    state and data passed in should then be replicated on it (`parallel.replicate`). swept: the program
+    takes a third argument, the members' hyperparameters {name: `[M]` (or `[M, R]`)}, mapped with the
+    state's leading axis (`secd_jax.sweep.member_hparams`)."""
     if mesh is not None:
         from secd_jax import parallel
 
         parallel.check_batch(mesh, cfg.batch_size)
         sampler = parallel.sharded_sampler(sampler, mesh)
-    return jax.jit(jax.vmap(make_iteration(policy, cfg, sampler), in_axes=(0, None)), donate_argnums=(0,))
+    in_axes = (0, None, 0) if swept else (0, None)
+    return jax.jit(jax.vmap(make_iteration(policy, cfg, sampler), in_axes=in_axes), donate_argnums=(0,))
 
 
 def device_memory_bytes(device=None) -> int | None:
@@ -238,7 +290,7 @@ def check_memory(compiled, cfg: TrainConfig, available: int | None = None) -> in
         raise MemoryError(
             f"one training iteration needs about {needed / 2**30:.1f} GiB but the device holds "
             f"{available / 2**30:.1f} GiB: lower train.batch_size (now {cfg.batch_size}), train.seeds "
-            f"(now {cfg.seeds}) or the network's size")
+            f"(now {cfg.seeds}), the values of train.sweep (now {cfg.members} models side by side) or the network's size")
     return needed
 
 
@@ -270,17 +322,23 @@ def fit(
 
         mesh = parallel.make_mesh(cfg.devices)
         state, data = parallel.replicate(state, mesh), parallel.replicate(data, mesh)
-    iteration = make_seeded_iteration(policy, cfg, sampler, mesh)
+    args = ()
+    if cfg.sweep:  # the members' traced values, one more argument of the same program
+        from secd_jax import sweep as sweep_lib
+
+        hp, _ = sweep_lib.member_hparams(sweep_lib.Sweep(cfg.sweep), policy, cfg.seeds)
+        args = (hp,) if mesh is None else (parallel.replicate(hp, mesh),)
+    iteration = make_seeded_iteration(policy, cfg, sampler, mesh, swept=bool(cfg.sweep))
     done = int(jax.device_get(state.step)[0])
     total_iters = -(-(cfg.steps if until is None else min(until, cfg.steps)) // cfg.steps_per_iter)
     first = done // cfg.steps_per_iter
     if first < total_iters:  # compiled ahead (jit reuses it) so an impossible size fails before it runs
-        check_memory(iteration.lower(state, data).compile(), cfg)
+        check_memory(iteration.lower(state, data, *args).compile(), cfg)
         if mesh is not None:
             parallel.barrier()  # several processes: all compiled before the first collective
     bar = tqdm(total=total_iters, initial=first, desc=f"train {policy.name}", unit="it", disable=not progress)
     for it in range(first, total_iters):
-        state, metrics = iteration(state, data)
+        state, metrics = iteration(state, data, *args)
         host = jax.device_get(summarize(metrics, seed_axis=True))
         bar.update(1)
         bar.set_postfix(loss=f"{float(host['loss'].mean()):.4f}", skipped=int(jax.device_get(state.skipped).sum()))

@@ -155,3 +155,13 @@ def test_bench_backends(tmp_path, results_untouched):
     assert pol["env_steps_per_s_scheduled"] > 0
     sp = res["speedup"]["cup_place"]["jax"]
     assert sp["over_c"] == pytest.approx(sp["mjx_physics_steps_per_s"] / sp["c_physics_steps_per_s"])
+
+
+def test_bench_sweep(tmp_path, results_untouched):
+    res = _run("bench_sweep", tmp_path / "sweep.json")
+    assert res["failed"] == {} and res["sweep"]["members"] == 4 and res["quick"] is True
+    assert set(res["cases"]) == {"swept", "sequential", "seeds_1", "seeds_2"}
+    for c in res["cases"].values():
+        assert c["samples_per_s"] > 0 and len(c["rounds_s"]) == 2
+    assert res["sweep_speedup"] == pytest.approx(res["cases"]["swept"]["samples_per_s"] / res["cases"]["sequential"]["samples_per_s"])
+    assert res["seed_cost_vs_one_seed"]["seeds_1"] == 1.0

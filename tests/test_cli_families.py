@@ -145,3 +145,28 @@ def test_secd_with_training_set_neighbour_positives_trains_and_reevaluates(workd
     weights = [r["positive_weight_mean"][0] for r in rows if r["kind"] == "train"]
     assert weights and all(0.0 < w <= 1.0 for w in weights)
     _check(run, _eval_without_demos(workdir, run, capsys), "secd-D")
+
+
+def test_secd_sweep_trains_its_values_in_one_run_and_reports_them_by_value(workdir, capsys):
+    """train.sweep: 2 lambda_clock values x 2 seeds = 4 models in one program; results group them by
+    value, the checkpoint holds all four, and `secd eval --seed-index` re-evaluates any member."""
+    run = _train(workdir, "secd-D-sweep", [*FAMILIES["secd-D"], "--train.seeds=2",
+                                          '--train.sweep={"policy.lambda_clock": [0.0, 2.0]}'])
+    results = json.loads((run / "results.json").read_text())
+    sw = results["sweep"]
+    assert sw["axes"] == {"policy.lambda_clock": [0.0, 2.0]} and sw["seeds"] == 2
+    assert [m["seed"] for m in sw["members"]] == [0, 1, 0, 1]
+    assert [v["values"] for v in sw["per_value"]] == [{"policy.lambda_clock": 0.0}, {"policy.lambda_clock": 2.0}]
+    assert [v["members"] for v in sw["per_value"]] == [[0, 1], [2, 3]]
+    assert len(results["per_seed"]) == len(results["final_eval"]) == 4
+    assert sw["per_value"][1]["across_seeds"]["best"]["per_seed"] == [results["per_seed"][m]["best"] for m in (2, 3)]
+    capsys.readouterr()
+    assert cli.main(["eval", f"--checkpoint={run / 'best.npz'}", "--seed-index=3", f"--json={run / 'm3.json'}"]) == 0
+    assert json.loads((run / "m3.json").read_text())["episodes"] == results["final_eval"][3]["episodes"]
+    # a field the method cannot trace is refused before anything trains
+    root, demos, tiny = workdir
+    capsys.readouterr()
+    assert cli.main(["train", f"--run.out_dir={root / 'bad-sweep'}", f"--task.demos={demos}", *tiny,
+                     '--train.sweep={"policy.num_knots": [8, 16]}']) == 1
+    assert "traces only" in capsys.readouterr().err
+    assert not (root / "bad-sweep" / "results.json").exists()

@@ -156,3 +156,27 @@ def test_git_commit_prefers_secd_commit_over_a_stale_checkout(tmp_path, monkeypa
     assert git_commit(tmp_path) == "9062e04abc"
     monkeypatch.delenv("SECD_COMMIT")
     assert git_commit(tmp_path / "nowhere") == "unknown"
+
+
+def test_a_swept_run_gives_one_cell_per_value_over_its_own_members(tmp_path):
+    """train.sweep trains value combinations x seeds side by side (value-major); a table cell must not
+    average different values: cells_from_run splits them, cell_from_run refuses to mix them."""
+    run = _fake_run(tmp_path, [[0.1, 0.2, 0.3], [0.2, 0.3, 0.4], [0.7, 0.9, 0.8], [0.6, 0.8, 1.0]])
+    cfg = json.loads((run / "config.json").read_text())
+    cfg["train"].update(seeds=2, sweep=[["policy.lambda_clock", [0.01, 1.0]]])
+    cfg["policy"].update(lambda_clock=1.0)
+    (run / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(ValueError, match="swept run"):
+        results.cell_from_run(run, method="secd-D")
+    low, high = results.cells_from_run(run, method="secd-D")
+    assert [p["best"] for p in low["per_seed"]] == [0.3, 0.4] and low["seeds"] == 2
+    assert [p["best"] for p in high["per_seed"]] == [0.9, 1.0]
+    assert low["best_mean"] == pytest.approx(0.35) and high["best_mean"] == pytest.approx(0.95)
+    assert low["sweep_values"] == {"policy.lambda_clock": 0.01}
+    assert low["policy_settings"]["lambda_clock"] == 0.01 and high["policy_settings"]["lambda_clock"] == 1.0
+    assert results.sweep_groups(cfg) == [({"policy.lambda_clock": 0.01}, [0, 1]), ({"policy.lambda_clock": 1.0}, [2, 3])]
+    # an unswept run is one cell, as before
+    cfg["train"].update(sweep=[], seeds=4)
+    (run / "config.json").write_text(json.dumps(cfg))
+    (one,) = results.cells_from_run(run, method="secd-D")
+    assert one["seeds"] == 4 and "sweep_values" not in one

@@ -338,3 +338,36 @@ def spec_dir(cell):
     import pathlib
 
     return pathlib.Path(cell.run_dir)
+
+
+def test_a_swept_cell_reports_one_row_per_value_over_its_own_members(tmp_path):
+    """A cell whose overrides carry train.sweep trains its values side by side in one program; the
+    report splits it into one row per value combination (training and conditions alike)."""
+    spec = grid.GridSpec.from_dict(_spec(axes={"method": ["secd-D"]}, seeds=2, out_dir=str(tmp_path / "g"),
+                                         base=BASE + ['train.sweep={"policy.lambda_clock": [0.01, 1.0]}']))
+    (cell,) = spec.cells()
+    cfg = grid.cell_config(spec, cell)
+    assert cfg.train.members == 4
+    run = pathlib.Path(cell.run_dir)
+    run.mkdir(parents=True)
+    from secd_jax import config as config_lib
+
+    (run / "config.json").write_text(json.dumps(config_lib.to_dict(cfg)))
+    rates = [0.1, 0.3, 0.8, 1.0]  # members (0.01, s0), (0.01, s1), (1.0, s0), (1.0, s1)
+    per = [{"episodes": 10, "successes": round(r * 10), "success_rate": r, "success_ci95": [r - .1, r]} for r in rates]
+    (run / "metrics.jsonl").write_text(json.dumps({"kind": "eval", "step": 4, "per_seed": per}) + "\n")
+    (run / "results.json").write_text(json.dumps({"task": "cup_place", "steps": 4, "nfe": 1}))
+    (run / "best.json").write_text(json.dumps({"step": 4}))
+    cond = spec.conditions(cell)[0]
+    grid.condition_path(cell, cond).write_text(json.dumps({
+        "overrides": list(cond.overrides), "step": 4, "per_seed": per[::-1], "env": {},
+        "eval": {"n_execute": 8, "inference_delay": 1, "episode_length": None, "seed": 0}}))
+    cells = grid.report_cells(spec)
+    rows = {(c["grid"]["cell"], c["grid"]["condition"]): c for c in cells}
+    assert set(rows) == {("secd-D[lambda_clock=0.01]", "train"), ("secd-D[lambda_clock=1.0]", "train"),
+                         ("secd-D[lambda_clock=0.01]", "delay1"), ("secd-D[lambda_clock=1.0]", "delay1")}
+    low, high = rows[("secd-D[lambda_clock=0.01]", "train")], rows[("secd-D[lambda_clock=1.0]", "train")]
+    assert low["best_mean"] == pytest.approx(0.2) and high["best_mean"] == pytest.approx(0.9)
+    assert low["pooled_best"] == pytest.approx(0.2) and high["seeds"] == 2
+    assert high["grid"]["sweep_values"] == {"policy.lambda_clock": 1.0} and high["grid"]["cell_id"] == "secd-D"
+    assert rows[("secd-D[lambda_clock=1.0]", "delay1")]["best_mean"] == pytest.approx(0.2)  # members 2, 3 reversed

@@ -261,6 +261,11 @@ class Policy:
     lr_groups: the per-subtree learning rates {params path prefix: lr} of the method's paper (onedp:
       {'generator': 1e-6}); the trainer reads them from TrainConfig.lr_groups, which the registry's
       training defaults set (`registry.train_defaults`).
+    hparams: the config fields a sweep may trace (`secd_jax.sweep`): loss_fn then takes a fourth argument
+      {field: value} whose values (traced scalars; `[R]` for a tuple field such as SECD's temperatures)
+      replace the config's constants in the loss, so one compiled program trains every value. Without it
+      (the default) loss_fn(params, batch, key) is the program it always was. SECD: lambda_clock,
+      lambda_curve, eta, affinity_floor, positive_temperature, temperatures; () for families without.
     internals: family-specific functions and constants, keyed by `INTERNALS` below.
     """
 
@@ -280,6 +285,7 @@ class Policy:
     generate: Callable[..., Any] | None = None
     dataset_neighbors: int = 0
     lr_groups: Mapping[str, float] = dataclasses.field(default_factory=dict)
+    hparams: tuple[str, ...] = ()
     internals: Mapping[str, Any] = dataclasses.field(default_factory=dict)
 
     # The keys of `internals`, per family (the only ones a family may set).
@@ -303,7 +309,7 @@ class Policy:
         """A family's Policy with the fields every family fills alike: horizon and n_obs_steps from the
         config's backbone fields (`backbone_config`), init_fn and encoder_cfg from `backbone` (a
         `Backbone`) unless given. obs_spec: the normalised spec (`normalize_obs_spec`). named: has_clock,
-        generate, dataset_neighbors, lr_groups, internals."""
+        generate, dataset_neighbors, lr_groups, hparams, internals."""
         held = backbone_config(cfg)
         if init_fn is None or encoder_cfg is None:
             if backbone is None:

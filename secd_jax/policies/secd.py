@@ -30,6 +30,9 @@ VARIANTS = ("A", "B", "C", "D")
 POSITIVES = ("paired", "neighbors")
 POSITIVE_SPACES = ("obs", "embedding")
 NEIGHBOR_SOURCES = ("batch", "dataset")
+# The continuous fields a sweep may trace (Policy.hparams, secd_jax.sweep): they only scale or shape the
+# loss, never a shape or a program's structure (variant, H, K, L, the network and the sampler do).
+HPARAMS = ("lambda_clock", "lambda_curve", "eta", "affinity_floor", "positive_temperature", "temperatures")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -251,13 +254,24 @@ def make(cfg: SECDConfig, obs_spec: Any, action_dim: int) -> Policy:
         leaf = jax.tree_util.tree_leaves(obs)[0]
         return leaf.shape[0]
 
-    def loss_fn(params, batch, key):
+    def loss_fn(params, batch, key, hparams=None):
+        # hparams: a sweep's traced values of HPARAMS fields (secd_jax.sweep); the rest stay constants
+        hp = dict(hparams or {})
+        unknown = sorted(set(hp) - set(HPARAMS))
+        if unknown:
+            raise ValueError(f"SECD's loss traces only {HPARAMS}; got {unknown}")
+        value = lambda name: hp[name] if name in hp else getattr(cfg, name)
+        temperatures = cfg.temperatures
+        if "temperatures" in hp:  # [R] traced: R (the number of kernels) stays static
+            temperatures = tuple(hp["temperatures"][i] for i in range(len(cfg.temperatures)))
         expert = jnp.asarray(batch["actions"], jnp.float32)
         b = expert.shape[0]
         z = jax.random.normal(key, (b, cfg.num_candidates, h, da), jnp.float32)
         cond = encoders.apply(params["encoder"], enc_cfg, batch["obs"])  # [B, G]
         out = _generate(params, cond, z)
         lam_clock, lam_curve = cfg.effective_lambdas
+        lam_clock, lam_curve = hp.get("lambda_clock", lam_clock), hp.get("lambda_curve", lam_curve)
+        positive_temperature = value("positive_temperature")
         positives = weights = None  # 'paired': the paired chunk, exactly as before the option existed
         if cfg.dataset_neighbors:
             if "neighbor_actions" not in batch or "neighbor_distance" not in batch:
@@ -265,24 +279,24 @@ def make(cfg: SECDConfig, obs_spec: Any, action_dim: int) -> Policy:
                                  f"and batch['neighbor_distance']: build the dataset's index first, "
                                  f"secd_jax.data.build_neighbor_index(dataset, {cfg.dataset_neighbors})")
             positives, weights = losses.indexed_positives(
-                expert, batch["neighbor_actions"], batch["neighbor_distance"], cfg.positive_temperature)
+                expert, batch["neighbor_actions"], batch["neighbor_distance"], positive_temperature)
         elif cfg.positives == "neighbors":
             positives, weights, _ = losses.neighbor_positives(
-                _positive_features(batch["obs"], cond), expert, cfg.num_positives, cfg.positive_temperature)
+                _positive_features(batch["obs"], cond), expert, cfg.num_positives, positive_temperature)
         loss, metrics = losses.secd_objective(
             out["actions"],
             expert,
             coeffs=out.get("coeffs"),
             phi=out.get("phi") if cfg.learned_clock else None,
             eps=cfg.eps,
-            eta=cfg.eta,
+            eta=value("eta"),
             lambda_clock=lam_clock,
             lambda_curve=lam_curve,
             num_curve_samples=cfg.num_curve_samples,
-            temperatures=cfg.temperatures,
+            temperatures=temperatures,
             per_timestep=cfg.per_timestep_drift,
             uniform_clock=not cfg.learned_clock,
-            affinity_floor=cfg.affinity_floor,
+            affinity_floor=value("affinity_floor"),
             positives=positives,
             positive_weights=weights,
         )
@@ -305,4 +319,4 @@ def make(cfg: SECDConfig, obs_spec: Any, action_dim: int) -> Policy:
 
     return Policy.create(f"secd-{cfg.variant}", cfg, spec, da, nfe=1, init_fn=init_fn, loss_fn=loss_fn,
                          sample_fn=sample_fn, encoder_cfg=enc_cfg, generate=generate, has_clock=cfg.learned_clock,
-                         dataset_neighbors=cfg.dataset_neighbors)
+                         dataset_neighbors=cfg.dataset_neighbors, hparams=HPARAMS)
