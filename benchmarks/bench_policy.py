@@ -7,12 +7,13 @@ JAX (this project): full-size SECD-D (widths 256/512/1024, kernel 5, Da 10, G 46
 one child process per XLA flag set (XLA reads XLA_FLAGS once per process):
   - `sample` at batch 1 (one latent, one network evaluation, decode): median latency of `--n-sample`
     jitted calls, each waited for; also the pipelined time per call (100 calls queued, one wait), which
-    is the device time when the host keeps ahead of the GPU
+    is the device time when the host keeps ahead of the GPU, and `dispatch_only_ms`, a one-kernel
+    program of the same arguments (the host's share: argument flattening, dispatch, a launch, the wait)
   - one full training step, B = 100 observations x K = 8 candidates (forward + backward + AdamW + EMA):
     median ms and samples/s
   - for every variant the kernel-launching instructions of the compiled (optimised) HLO, and for the
     variants named by --profile a jax.profiler trace: GPU kernels per call, GPU busy time, top kernels
-Variant names: {float32|bfloat16}/{xla|im2col}[/split][/bf16params]
+Variant names: {float32|bfloat16}/{xla|im2col}[/split][/bf16params][/scan][/flat]
   xla|im2col   UNetConfig.conv_impl (same numbers)
   split        UNetConfig.split_skip: no skip concatenation in the up path (weight slices; same numbers)
   bf16params   training only: parameters, AdamW moments and EMA STORED in bfloat16 (no float32 master
@@ -20,6 +21,11 @@ Variant names: {float32|bfloat16}/{xla|im2col}[/split][/bf16params]
   scan         training only: the trainer's own `make_iteration`, SCAN_STEPS steps in one lax.scan per
                call (one dispatch and one wait per 20 steps, as `secd train` runs); ms = call time / 20.
                Without it every step is its own jitted call, waited for (the launch-bound worst case).
+  flat         parameters as a few flat buffers (`secd_jax.flat`; same numbers). sample: one weight buffer
+               per dtype, sliced inside the program (2 arguments instead of ~200 leaves). train: params,
+               AdamW moments and EMA flat; with scan the trainer's `TrainConfig.flat_update` (converted
+               once per call), without it the state is KEPT flat between calls
+               (`train.make_step(layout=...)`), so each call passes ~10 buffers instead of ~800 leaves.
 Every variant uses fuse_film (one matrix product for all FiLM projections; same numbers).
 PyTorch (reference, benchmarks/torch_unet.py = DP's ConditionalUnet1D, checked against the golden file),
 in its own child process: forward at batch 1 (eager and CUDA graph), a training step on 800 samples
@@ -91,13 +97,15 @@ DEFAULT_PLAN = {
                   "bfloat16/im2col/bf16params"],
         "profile": ["sample:bfloat16/im2col", "train:bfloat16/im2col", "train:float32/xla"],
     },
-    "cmdbuf_min1": {"sample": ["float32/im2col", "bfloat16/im2col"],
-                    "train": ["float32/im2col", "bfloat16/im2col", "float32/im2col/scan", "bfloat16/im2col/scan"]},
+    "cmdbuf_min1": {"sample": ["float32/im2col", "bfloat16/im2col", "float32/im2col/flat", "bfloat16/im2col/flat"],
+                    "train": ["float32/im2col", "bfloat16/im2col", "float32/im2col/scan", "bfloat16/im2col/scan",
+                              "bfloat16/im2col/flat", "bfloat16/im2col/scan/flat"]},
     "no_cmdbuf": {"sample": ["float32/im2col", "bfloat16/im2col"], "train": []},
     "triton_gemm_any": {"sample": ["bfloat16/im2col"], "train": ["bfloat16/im2col"]},
 }
 QUICK_PLAN = {
-    "default": {"sample": ["float32/xla", "float32/im2col/split"], "train": ["float32/im2col/bf16params"],
+    "default": {"sample": ["float32/xla", "float32/im2col/split", "float32/im2col/flat"],
+                "train": ["float32/im2col/bf16params", "float32/im2col/flat", "float32/im2col/scan/flat"],
                 "profile": ["sample:float32/xla"]},
     "no_cmdbuf": {"sample": ["float32/im2col"], "train": []},
 }
@@ -204,15 +212,17 @@ def profile_calls(fn, n: int, trace_dir: str) -> dict:
 def _parse_variant(name: str) -> dict:
     parts = name.split("/")
     if len(parts) < 2 or parts[0] not in ("float32", "bfloat16") or parts[1] not in ("xla", "im2col"):
-        raise ValueError(f"variant {name!r}: expected {{float32|bfloat16}}/{{xla|im2col}}[/split][/bf16params][/scan]")
+        raise ValueError(f"variant {name!r}: expected {{float32|bfloat16}}/{{xla|im2col}}[/split][/bf16params][/scan][/flat]")
     extra = set(parts[2:])
-    bad = extra - {"split", "bf16params", "scan"}
+    bad = extra - {"split", "bf16params", "scan", "flat"}
     if bad:
         raise ValueError(f"variant {name!r}: unknown options {sorted(bad)}")
     if "scan" in extra and "bf16params" in extra:
         raise ValueError(f"variant {name!r}: 'scan' times the trainer's own iteration, which has no bf16params mode")
+    if "flat" in extra and "bf16params" in extra:
+        raise ValueError(f"variant {name!r}: 'flat' keeps the float32 master state; bf16params stores another")
     return {"dtype": parts[0], "impl": parts[1], "split": "split" in extra, "bf16params": "bf16params" in extra,
-            "scan": "scan" in extra}
+            "scan": "scan" in extra, "flat": "flat" in extra}
 
 
 def _policy(v: dict, widths: tuple[int, ...]):
@@ -244,7 +254,14 @@ def jax_child(plan: dict, quick: bool, trace_root: str, widths: tuple[int, ...])
             out.setdefault("parameters", pol.param_count(params))
             if v["dtype"] == "bfloat16":  # pre-cast the network weights once: no per-call weight conversion
                 params = dict(params, unet=jax.tree.map(lambda x: x.astype(jnp.bfloat16), params["unet"]))
-            fn = jax.jit(pol.sample_fn)
+            sample_fn = pol.sample_fn
+            if v["flat"]:  # the weights as one buffer per dtype, sliced inside the program
+                from secd_jax import flat
+
+                layout = flat.layout_of(params)
+                params = layout.flatten(params)
+                sample_fn = lambda p, o, k: pol.sample_fn(layout.unflatten(p), o, k)  # noqa: E731
+            fn = jax.jit(sample_fn)
             t0 = time.perf_counter()
             compiled = fn.lower(params, obs1, key).compile()
             compile_s = time.perf_counter() - t0
@@ -259,7 +276,13 @@ def jax_child(plan: dict, quick: bool, trace_root: str, widths: tuple[int, ...])
             jax.block_until_ready(outs)
             pipelined = (time.perf_counter() - t0) * 10.0
             del outs
+            # the host's share: a program of the same arguments that launches one tiny kernel, waited for
+            # (argument flattening, dispatch, one launch, the wait)
+            trivial = jax.jit(lambda p, o, k: o[0, 0, 0] * 2.0)
+            jax.block_until_ready(trivial(params, obs1, key))
+            dispatch = _median_ms(lambda: jax.block_until_ready(trivial(params, obs1, key)), n_lat)
             r = {"median_ms": min(ms, ms2), "median_ms_runs": [ms, ms2], "pipelined_ms_per_call": pipelined,
+                 "dispatch_only_ms": dispatch, "argument_leaves": len(jax.tree.leaves((params, obs1, key))),
                  "compile_s": compile_s, "hlo": hlo_kernel_stats(compiled.as_text())}
             if f"sample:{name}" in profiles:
                 try:
@@ -300,11 +323,18 @@ def jax_child(plan: dict, quick: bool, trace_root: str, widths: tuple[int, ...])
                 # The trainer's own iteration: SCAN_STEPS steps in one lax.scan (one dispatch, one wait),
                 # as `secd train` runs them; the batch is passed as `data` and returned by the sampler.
                 iteration = train.make_iteration(
-                    pol, dataclasses.replace(tcfg, steps_per_iter=SCAN_STEPS), lambda data, _key: data)
+                    pol, dataclasses.replace(tcfg, steps_per_iter=SCAN_STEPS, flat_update=v["flat"]),
+                    lambda data, _key: data)
 
                 def step_fn(s, b):
                     new, metrics = iteration(s, b)
                     return new, jax.tree.map(lambda x: x[-1], metrics)
+            elif v["flat"]:  # the state stays flat between calls: a few buffers in, a few out
+                from secd_jax import flat
+
+                layout = flat.layout_of(state.params, tcfg.adamw())
+                state = train.flat_state(layout, state)
+                step_fn = train.make_step(pol, tcfg, layout=layout)
             else:
                 step_fn = base_step
             per_call = SCAN_STEPS if v["scan"] else 1
@@ -480,7 +510,7 @@ def ratios_from(result: dict) -> dict:
                 # SCAN_STEPS steps) when the torch child measured that; per-step waits otherwise
                 ref32, refbf, ref = tf32, tbf, "per-step wait"
                 loop32 = t.get(f"train_step_800_eager_float32_ms_loop{SCAN_STEPS}")
-                if name.endswith("/scan") and loop32:
+                if "scan" in name.split("/") and loop32:
                     ref32, refbf = loop32, t[f"train_step_800_eager_bf16_autocast_ms_loop{SCAN_STEPS}"]
                     ref = f"torch loop of {SCAN_STEPS} steps, one wait"
                 out[f"{fs}:train:{name}"] = {"throughput_vs_torch_eager_float32": ref32 / r["ms"],

@@ -250,12 +250,15 @@ def update(
     lr_scale: jax.Array | float = 1.0,
     *,
     decay_mask: PyTree | Callable[[str], bool] | None = None,
+    learning_rates: PyTree | None = None,
 ) -> tuple[PyTree, OptState, dict[str, jax.Array]]:
     """One AdamW step. Returns (new_params, new_state, info).
 
     grads, params: the same tree. lr_scale: schedule factor for this update ([] scalar, may be traced),
     e.g. `cosine_with_warmup(state.count, W, N)`. decay_mask: optional tree of bools (True = decay) or a
-    predicate on the "/"-joined leaf path, instead of `cfg.no_decay`.
+    predicate on the "/"-joined leaf path, instead of `cfg.no_decay`. learning_rates: optional tree of
+    each leaf's base lr (Python floats), instead of `cfg.lr` / `cfg.lr_groups` (which must then be
+    empty); `secd_jax.flat` passes its groups' rates so.
     info: grad_norm (global norm before clipping), update_norm (global norm of new_params - params),
     lr (base lr times lr_scale; the default group's lr).
     """
@@ -274,7 +277,13 @@ def update(
     g_leaves = treedef.flatten_up_to(grads)
     m_leaves = treedef.flatten_up_to(state.mu)
     v_leaves = treedef.flatten_up_to(state.nu)
-    lr_leaves = treedef.flatten_up_to(leaf_learning_rates(params, cfg))
+    if learning_rates is None:
+        lr_leaves = treedef.flatten_up_to(leaf_learning_rates(params, cfg))
+    else:
+        if cfg.lr_groups:
+            raise ValueError("learning_rates and AdamWConfig.lr_groups were both given; use one")
+        _check_same_tree("learning_rates", learning_rates, "params", params)
+        lr_leaves = [check_float("learning_rates leaf", lr, low=0.0) for lr in treedef.flatten_up_to(learning_rates)]
     decay_leaves = _resolve_decay_mask(params, cfg, decay_mask)
 
     grad_norm = global_norm(g_leaves)

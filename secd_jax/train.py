@@ -50,6 +50,10 @@ class TrainConfig:
       'train.lr_scale': [values]}, stored as ((name, (values...)), ...); () = no sweep. The trained axis
       then holds `members` = (value combinations) x seeds, value-major (member m: combination m // seeds,
       seed m % seeds).
+    flat_update: inside the scanned iteration keep parameters, AdamW moments and EMA as a few flat
+      buffers (`secd_jax.flat`), so the update is a handful of kernels instead of several per leaf; the
+      state is converted once per iteration (checkpoints keep the tree). The same arithmetic: equal to
+      the tree update to float rounding (tests/test_flat.py).
     """
 
     steps: int = 100_000
@@ -69,6 +73,7 @@ class TrainConfig:
     seeds: int = 1
     devices: int | str = 1
     sweep: Any = ()
+    flat_update: bool = False
 
     def __post_init__(self):
         V.check_int("TrainConfig.steps", self.steps, min_value=1)
@@ -77,6 +82,8 @@ class TrainConfig:
         V.check_int("TrainConfig.warmup", self.warmup, min_value=0)
         V.check_int("TrainConfig.max_offset", self.max_offset, min_value=0)
         V.check_int("TrainConfig.seeds", self.seeds, min_value=1)
+        if not isinstance(self.flat_update, bool):
+            raise ValueError(f"TrainConfig.flat_update must be true or false; got {self.flat_update!r}")
         if self.devices != "auto":
             V.check_int("TrainConfig.devices", self.devices, min_value=1)
             if self.batch_size % self.devices:
@@ -164,15 +171,21 @@ def _all_finite(tree) -> jax.Array:
 LR_SCALE = "lr_scale"  # the trainer's own traced hyperparameter: a factor on every group's learning rate
 
 
-def make_step(policy: Policy, cfg: TrainConfig, *, axis_name: str | None = None) -> Callable:
+def make_step(policy: Policy, cfg: TrainConfig, *, axis_name: str | None = None, layout=None) -> Callable:
     """(state, batch[, hparams]) -> (state, metrics): one guarded AdamW + EMA update.
 
     With `axis_name` (inside shard_map over a 'data' axis) gradients and metrics are averaged over the
     axis, so every replica applies the same update. hparams: a sweep member's traced values
     (`secd_jax.sweep`): 'lr_scale' multiplies the learning-rate schedule, the other keys (the policy's
-    `Policy.hparams` fields) go to its loss; None or {} is the unswept program.
+    `Policy.hparams` fields) go to its loss; None or {} is the unswept program. layout: a
+    `secd_jax.flat.Layout`; the state's params, moments and EMA are then its flat group buffers
+    (`flat_state`): the loss sees the tree, the gradient is flattened once, the update runs per group.
     """
     adamw, ema_cfg = cfg.adamw(), cfg.ema()
+    update_kw = {}
+    if layout is not None:  # the groups carry each leaf's lr and decay: one scalar setting per buffer
+        update_kw = {"decay_mask": layout.decays(), "learning_rates": layout.learning_rates()}
+        adamw = dataclasses.replace(adamw, lr_groups=(), no_decay=())
 
     def loss_with(params, batch, key, loss_hp):
         return policy.loss_fn(params, batch, key, loss_hp) if loss_hp else policy.loss_fn(params, batch, key)
@@ -186,7 +199,10 @@ def make_step(policy: Policy, cfg: TrainConfig, *, axis_name: str | None = None)
         if unknown:
             raise ValueError(f"{policy.name} traces only {list(policy.hparams) + [LR_SCALE]}; got {unknown}")
         key, loss_key = jax.random.split(state.key)
-        (loss, metrics), grads = loss_and_grad(state.params, batch, loss_key, hp)
+        params = state.params if layout is None else layout.unflatten(state.params)
+        (loss, metrics), grads = loss_and_grad(params, batch, loss_key, hp)
+        if layout is not None:
+            grads = layout.flatten(grads)
         if axis_name is not None:
             grads = jax.lax.pmean(grads, axis_name)
             loss, metrics = jax.lax.pmean((loss, metrics), axis_name)
@@ -194,7 +210,7 @@ def make_step(policy: Policy, cfg: TrainConfig, *, axis_name: str | None = None)
         scale = cfg.lr_scale(state.opt.count)
         if lr_factor is not None:
             scale = scale * lr_factor
-        new_params, new_opt, info = optim.update(grads, state.opt, state.params, adamw, scale)
+        new_params, new_opt, info = optim.update(grads, state.opt, state.params, adamw, scale, **update_kw)
         new_ema = ema_lib.update(state.ema, new_params, ema_cfg)
         keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(finite, a, b), new, old)
         state = TrainState(
@@ -217,18 +233,40 @@ def make_iteration(policy: Policy, cfg: TrainConfig, sampler: Callable[[Any, jax
 
     sampler(data, key) -> batch draws a batch on the device (e.g. `secd_jax.data.sample_batch`); `data`
     is an argument (not a closure constant) so large datasets are not baked into the program. hparams:
-    as `make_step`, the same for every step of the iteration.
+    as `make_step`, the same for every step of the iteration. With `cfg.flat_update` the scan carries
+    the state's flat form (`flat_state`); it comes back as the tree.
     """
-    step = make_step(policy, cfg)
-
     def iteration(state: TrainState, data: Any, hparams: Mapping[str, Any] | None = None):
+        layout = None
+        if cfg.flat_update:  # built from the (per-member) shapes being traced
+            from secd_jax import flat
+
+            layout = flat.layout_of(state.params, cfg.adamw())
+            state = flat_state(layout, state)
+        step = make_step(policy, cfg, layout=layout)
+
         def body(s, _):
             batch_key = jax.random.fold_in(s.key, 0x5EED)
             return step(s, sampler(data, batch_key), hparams)
 
-        return jax.lax.scan(body, state, None, length=cfg.steps_per_iter)
+        state, metrics = jax.lax.scan(body, state, None, length=cfg.steps_per_iter)
+        return (state if layout is None else tree_state(layout, state)), metrics
 
     return iteration
+
+
+def flat_state(layout, state: TrainState) -> TrainState:
+    """The state with params, AdamW moments and EMA params as `layout`'s flat group buffers."""
+    return state._replace(params=layout.flatten(state.params),
+                          opt=state.opt._replace(mu=layout.flatten(state.opt.mu), nu=layout.flatten(state.opt.nu)),
+                          ema=state.ema._replace(params=layout.flatten(state.ema.params)))
+
+
+def tree_state(layout, state: TrainState) -> TrainState:
+    """`flat_state` undone: every buffer back to the parameter tree."""
+    return state._replace(params=layout.unflatten(state.params),
+                          opt=state.opt._replace(mu=layout.unflatten(state.opt.mu), nu=layout.unflatten(state.opt.nu)),
+                          ema=state.ema._replace(params=layout.unflatten(state.ema.params)))
 
 
 def summarize(metrics: Mapping[str, jax.Array], *, seed_axis: bool = False) -> dict[str, jax.Array]:
