@@ -41,6 +41,23 @@ def backend_env(name: str, impl: str):
     return envs.make(name, **BACKEND_OVERRIDES[impl].get(name, {}))
 
 
+def random_walk_dataset(n: int = 240, length: int = 40, obs_dim: int = 5, action_dim: int = 3):
+    """A normalised device dataset of n // length random-walk episodes (seeded): the trainer-level tests'
+    data (horizon 8, 2 observation steps, 4 executed), where only the arithmetic is checked, not learning."""
+    import numpy as np
+
+    from secd_jax import data as data_lib
+    from secd_jax import normalizer
+
+    rng = np.random.default_rng(0)
+    obs = np.cumsum(rng.normal(size=(n, obs_dim)).astype(np.float32) * 0.1, axis=0)
+    actions = np.cumsum(rng.normal(size=(n, action_dim)).astype(np.float32) * 0.1, axis=0)
+    store = data_lib.EpisodeStore(obs={"state": obs}, actions=actions,
+                                  episode_ends=np.arange(1, n // length + 1) * length, obs_keys=("state",))
+    ds = data_lib.to_device(store, horizon=8, n_obs_steps=2, n_action_steps=4)
+    return data_lib.normalize_dataset(ds, normalizer.fit(store.state_obs()), normalizer.fit(store.actions))
+
+
 @pytest.fixture
 def x64():
     """Run a test body in float64 (gradient checks, golden parity)."""

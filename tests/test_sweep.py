@@ -7,24 +7,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import random_walk_dataset
 
 from secd_jax import config as config_lib
 from secd_jax import data as data_lib
-from secd_jax import normalizer, sweep, train
+from secd_jax import sweep, train
 from secd_jax.policies import NetworkConfig, secd
 
 NET = NetworkConfig(down_dims=(8, 16), embed_dim=8, n_groups=4)
 
 
 def _setup(variant="D", **policy):
-    rng = np.random.default_rng(0)
-    n, length = 240, 40
-    obs = np.cumsum(rng.normal(size=(n, 5)).astype(np.float32) * 0.1, axis=0)
-    actions = np.cumsum(rng.normal(size=(n, 3)).astype(np.float32) * 0.1, axis=0)
-    store = data_lib.EpisodeStore(obs={"state": obs}, actions=actions, episode_ends=np.arange(1, n // length + 1) * length,
-                                  obs_keys=("state",))
-    ds = data_lib.to_device(store, horizon=8, n_obs_steps=2, n_action_steps=4)
-    ds = data_lib.normalize_dataset(ds, normalizer.fit(store.state_obs()), normalizer.fit(store.actions))
+    ds = random_walk_dataset()
     pcfg = secd.SECDConfig(variant=variant, network=NET, horizon=8, num_candidates=4, **policy)
     tcfg = train.TrainConfig(steps=100, batch_size=6, steps_per_iter=3, warmup=2)
     cfg = config_lib.ExperimentConfig(policy=pcfg, train=tcfg)
