@@ -79,11 +79,18 @@ def _print_results(results: dict, run_dir: pathlib.Path) -> None:
     print()
     print(f"== {results['policy']} on {results['task']} ({results['nfe']} NFE, {results['parameters']:,} parameters, "
           f"{results['train_seconds']:.0f} s of training on {results['device']})")
+    members = results.get("sweep", {}).get("members")  # a sweep: member m = (its values, its seed)
     for s, (ev, rep) in enumerate(zip(final, results["per_seed"])):
         lo, hi = ev["success_ci95"]
-        print(f"seed {s}: final success {ev['success_rate']:.3f} over {ev['episodes']} episodes "
+        who = f"seed {s}" if not members else (
+            f"member {s} ({', '.join(f'{k}={v}' for k, v in members[s]['values'].items())}, seed {members[s]['seed']})")
+        print(f"{who}: final success {ev['success_rate']:.3f} over {ev['episodes']} episodes "
               f"(95% Wilson CI [{lo:.3f}, {hi:.3f}]); best {rep['best']:.3f}; mean of last evaluations "
               f"{[v for k, v in rep.items() if k.startswith('final')][0]:.3f}")
+    for i, v in enumerate(results.get("sweep", {}).get("per_value", [])):
+        best = v["across_seeds"]["best"]
+        print(f"{', '.join(f'{k}={x}' for k, x in v['values'].items())}: best {best['mean']:.3f} +- {best['std']:.3f} "
+              f"over {len(v['members'])} seed(s); its best checkpoint: {run_dir / f'best_value_{i}.npz'}")
     media = results.get("media", {})
     if media:
         if "clock_plot" in media:

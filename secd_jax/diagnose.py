@@ -1509,6 +1509,12 @@ def main(argv: list[str] | None = None) -> int:
     env = prep.env
     report: dict[str, Any] = {"checkpoint": str(path), "step": meta["step"], "seed_index": a.seed_index,
                               "task": cfg.task.name, "policy": prep.policy.name}
+    member_policy = cfg.policy  # the settings this model trained with: a sweep member's own values
+    if cfg.train.sweep:
+        from secd_jax import sweep as sweep_lib
+
+        report["sweep_member"], member_cfg = sweep_lib.member_of(cfg, a.seed_index)
+        member_policy = member_cfg.policy
 
     experiment.log(f"closed-loop evaluation: {a.episodes} episodes")
     host = evaluate.host_simulated(env)  # RoboMimic: robosuite in the runner's workers, no MJX state rows
@@ -1570,8 +1576,8 @@ def main(argv: list[str] | None = None) -> int:
                     report["positive_neighbours"].update(space="obs", trained_with=cfg.policy.neighbor_source)
                 except ValueError as exc:  # e.g. a demos file too small for the batch
                     report["positive_neighbours"] = {"skipped": str(exc)}
-            if any(getattr(cfg.policy, "effective_lambdas", (0.0, 0.0))):
-                report["alignment_targets"] = alignment_targets(store, prep.normalizers["action"], cfg.policy)
+            if any(getattr(member_policy, "effective_lambdas", (0.0, 0.0))):
+                report["alignment_targets"] = alignment_targets(store, prep.normalizers["action"], member_policy)
             else:
                 report["alignment_targets"] = {"skipped": f"{prep.policy.name} trains without SECD's clock and curve "
                                                           "alignment losses"}

@@ -214,5 +214,8 @@ def secd_objective(
         q = curve.evaluate_unchecked(coeffs, curve.uniform_samples(j, coeffs.dtype))  # [B, K, J, Da]
         l_curve = curve_loss(q, q_star[:, None])
     loss = total_loss(l_drift, l_clock, l_curve, lambda_clock, lambda_curve)
-    metrics.update(clock_loss=l_clock, curve_loss=l_curve, loss=loss)
+    # a swept (traced) weight of 0 computes its term to multiply it away: log 0 then, as its unswept run
+    # (which skips the term) does, so a member's metrics equal that run's
+    logged = lambda w, l: jnp.where(w > 0, l, zero) if V.is_traced(w) else l  # noqa: E731
+    metrics.update(clock_loss=logged(lambda_clock, l_clock), curve_loss=logged(lambda_curve, l_curve), loss=loss)
     return loss, metrics

@@ -61,12 +61,18 @@ class Sweep:
         object.__setattr__(self, "axes", tuple(axes))
 
     @classmethod
-    def parse(cls, spec: Mapping[str, Sequence[Any]] | "Sweep") -> "Sweep":
+    def parse(cls, spec: Mapping[str, Sequence[Any]] | Sequence[tuple[str, Sequence[Any]]] | "Sweep") -> "Sweep":
+        """From {name: [values]}, from (name, values) pairs (a config's stored form; a name given twice
+        is refused, not collapsed), or a Sweep."""
         if isinstance(spec, Sweep):
             return spec
-        if not isinstance(spec, Mapping):
+        if isinstance(spec, Mapping):
+            items = list(spec.items())
+        elif isinstance(spec, (list, tuple)) and all(isinstance(x, (list, tuple)) and len(x) == 2 for x in spec):
+            items = [tuple(x) for x in spec]
+        else:
             raise ValueError(f"a sweep is {{'policy.<field>' | 'train.lr_scale': [values]}}; got {spec!r}")
-        return cls(tuple((k, tuple(v) if isinstance(v, (list, tuple)) else v) for k, v in spec.items()))
+        return cls(tuple((k, tuple(v) if isinstance(v, (list, tuple)) else v) for k, v in items))
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -89,15 +95,30 @@ class Sweep:
         return {n: [list(x) if isinstance(x, tuple) else x for x in v] for n, v in self.axes}
 
 
-def check(sw: Sweep, policy: Policy, train_cfg=None) -> Sweep:
-    """Refuse names the policy does not trace, fields its configuration never reads, and values its
-    config refuses (each value is applied to a copy of the config, whose validation runs)."""
+def _check_number(name: str, v: Any) -> None:
+    """A swept value (or one entry of a tuple value) is a real number that float32, the dtype it is
+    traced in, holds: finite, and not rounded to 0 from a nonzero value."""
+    if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
+        raise ValueError(f"sweep axis {name!r}: values must be numbers; got {v!r}")
+    with np.errstate(over="ignore"):  # an overflow is what is checked for here, not a warning to give
+        f32 = np.float32(v)
+    if not (math.isfinite(v) and np.isfinite(f32)) or (v != 0 and f32 == 0):
+        raise ValueError(f"sweep axis {name!r}: {v!r} is not a finite float32 value (swept values are traced in float32)")
+
+
+def check(sw: Sweep, policy: Policy) -> Sweep:
+    """Refuse names the policy does not trace, fields its configuration never reads (in any of the
+    sweep's value combinations: e.g. eta while every combination has zero alignment weights), values
+    that are not finite float32 numbers, and values its config refuses (each value is applied to a copy
+    of the config, whose validation runs)."""
     cfg = policy.cfg
-    unused = set(cfg.unused_fields()) if hasattr(cfg, "unused_fields") else set()
     for name, values in sw.axes:
+        for v in values:
+            for x in (v if isinstance(v, tuple) else (v,)):
+                _check_number(name, x)
         if name == TRAIN_LR_SCALE:
             for v in values:
-                if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0):
+                if not v > 0:
                     raise ValueError(f"sweep axis {name!r}: values must be finite numbers > 0; got {v!r}")
             continue
         field = name[len("policy."):]
@@ -105,8 +126,6 @@ def check(sw: Sweep, policy: Policy, train_cfg=None) -> Sweep:
             raise ValueError(f"sweep axis {name!r}: {policy.name} traces only "
                              f"{[f'policy.{h}' for h in policy.hparams] + [TRAIN_LR_SCALE]}; other fields change "
                              "the program and need a grid axis (a program per value)")
-        if field in unused:
-            raise ValueError(f"sweep axis {name!r}: {policy.name}'s configuration never reads {field!r}")
         for v in values:
             default = getattr(cfg, field)
             if isinstance(default, tuple) != isinstance(v, tuple) or (isinstance(v, tuple) and len(v) != len(default)):
@@ -115,6 +134,17 @@ def check(sw: Sweep, policy: Policy, train_cfg=None) -> Sweep:
                 dataclasses.replace(cfg, **{field: v})
             except (TypeError, ValueError) as exc:
                 raise ValueError(f"sweep axis {name!r}, value {v!r}: {exc}") from None
+    if hasattr(cfg, "unused_fields"):  # a field no combination reads (another swept field may switch it on)
+        fields = [n[len("policy."):] for n in sw.names if n != TRAIN_LR_SCALE]
+        read = set()
+        for combo in sw.combinations():
+            pol = {n[len("policy."):]: v for n, v in combo.items() if n != TRAIN_LR_SCALE}
+            read |= set(fields) - set(dataclasses.replace(cfg, **pol).unused_fields())
+        idle = [f for f in fields if f not in read]
+        if idle:
+            raise ValueError(f"sweep axes {[f'policy.{f}' for f in idle]}: {policy.name}'s configuration never "
+                             "reads them, in no value combination of the sweep (SECDConfig.unused_fields): it would "
+                             "train the same model for every value")
     return sw
 
 
@@ -165,3 +195,18 @@ def member_config(sw: Sweep, cfg, member: Mapping[str, Any]):
             t, lr=t.lr * f, encoder_lr=None if t.encoder_lr is None else t.encoder_lr * f,
             lr_groups=tuple((k, v * f) for k, v in t.lr_groups)))
     return new
+
+
+def member_of(cfg, index: int) -> tuple[dict[str, Any], Any]:
+    """({'values': {name: value}, 'seed': s}, the unswept config it equals) of member `index` of the
+    swept run configured by `cfg` (an ExperimentConfig with train.sweep): what a report of one member
+    (`secd diagnose --seed-index`) must read its settings from, not the run's base config."""
+    if not cfg.train.sweep:
+        raise ValueError("the run has no train.sweep")
+    sw = Sweep.parse(cfg.train.sweep)
+    members = sw.members(cfg.train.seeds)
+    if not 0 <= index < len(members):
+        raise ValueError(f"member index must lie in [0, {len(members) - 1}]; got {index}")
+    m = members[index]
+    values = {k: list(v) if isinstance(v, tuple) else v for k, v in m["values"].items()}
+    return {"values": values, "seed": m["seed"]}, member_config(sw, cfg, m)

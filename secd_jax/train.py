@@ -98,7 +98,7 @@ class TrainConfig:
             from secd_jax import sweep as sweep_lib  # names and value lists; the policy checks the rest
 
             try:
-                axes = sweep_lib.Sweep.parse(dict(self.sweep) if not isinstance(self.sweep, Mapping) else self.sweep).axes
+                axes = sweep_lib.Sweep.parse(self.sweep).axes
             except (TypeError, ValueError) as exc:
                 raise ValueError(f"TrainConfig.sweep: {exc}") from None
             object.__setattr__(self, "sweep", axes)

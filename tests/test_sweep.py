@@ -53,6 +53,9 @@ def test_each_member_equals_the_unswept_run_of_its_values_and_seed():
         np.testing.assert_allclose(np.asarray(swept.step[m]), np.asarray(alone.step[0]))
         np.testing.assert_allclose(np.asarray(metrics["loss"][m]), np.asarray(alone_metrics["loss"][0]), rtol=2e-5, atol=1e-6)
         np.testing.assert_allclose(np.asarray(metrics["lr"][m]), np.asarray(alone_metrics["lr"][0]), rtol=1e-6)
+        # the logged terms too: a swept 0 weight logs 0 for its term, as the run that skips it does
+        np.testing.assert_allclose(np.asarray(metrics["clock_loss"][m]), np.asarray(alone_metrics["clock_loss"][0]),
+                                   rtol=2e-5, atol=1e-6)
         # AdamW normalises each update, so a near-zero gradient's rounding can move a parameter by up to
         # one step's lr (here <= 2e-4 x warm-up): 2e-5 absolute is a tenth of that, far below what a
         # wrong value of any swept field moves (the members below differ by far more)
@@ -85,12 +88,38 @@ def test_the_unswept_program_is_unchanged_by_the_hparams_argument():
     ({"train.lr_scale": [0.0]}, "D", "> 0"),
     ({"train.lr": [1e-4]}, "D", "train.lr_scale"),
     ({"policy.eta": []}, "D", "non-empty"),
+    ({"policy.eta": [True]}, "D", "numbers"),  # a bool is not a value (it would train eta = 1)
+    ({"policy.eta": ["0.1"]}, "D", "numbers"),
+    ({"policy.temperatures": [(0.02, "0.05", 0.2)]}, "D", "numbers"),
+    ({"train.lr_scale": [1e40]}, "D", "float32"),  # inf once traced: every parameter would go to inf
+    ({"policy.eta": [1e-50]}, "D", "float32"),  # 0 once traced
 ])
 def test_bad_sweeps_are_refused(spec, variant, match):
     cfg, _ = _setup(variant=variant)
     pol = secd.make(cfg.policy, {"state": (5,)}, 3)
     with pytest.raises(ValueError, match=match):
         sweep.member_hparams(sweep.Sweep.parse(spec), pol, seeds=1)
+
+
+def test_a_sweep_no_combination_reads_is_refused_and_one_another_axis_switches_on_is_not():
+    cfg, _ = _setup(lambda_clock=0.0, lambda_curve=0.0)  # D without alignment terms: eta is never read
+    pol = secd.make(cfg.policy, {"state": (5,)}, 3)
+    with pytest.raises(ValueError, match="in no value combination"):
+        sweep.check(sweep.Sweep.parse({"policy.eta": [0.01, 0.1]}), pol)
+    # a lambda_clock axis with a nonzero value makes eta matter in those combinations
+    sweep.check(sweep.Sweep.parse({"policy.lambda_clock": [0.0, 0.5], "policy.eta": [0.01, 0.1]}), pol)
+    cfg, _ = _setup(positives="neighbors", num_positives=1)  # the paired chunk alone: weight 1 at any T
+    pol = secd.make(cfg.policy, {"state": (5,)}, 3)
+    with pytest.raises(ValueError, match="in no value combination"):
+        sweep.check(sweep.Sweep.parse({"policy.positive_temperature": [0.5, 2.0]}), pol)
+
+
+def test_a_name_given_twice_is_refused_in_any_form():
+    with pytest.raises(ValueError, match="given twice"):
+        train.TrainConfig(sweep=(("policy.eta", (0.1,)), ("policy.eta", (0.2, 0.3))))
+    with pytest.raises(ValueError, match="given twice"):
+        sweep.Sweep.parse([("train.lr_scale", [1.0]), ("train.lr_scale", [2.0])])
+    assert train.TrainConfig(sweep={"policy.eta": [0.1, 0.2]}).sweep == (("policy.eta", (0.1, 0.2)),)
 
 
 def test_families_without_traced_fields_refuse_policy_axes_and_take_lr_scale():
@@ -113,3 +142,27 @@ def test_member_config_folds_lr_scale_into_every_learning_rate():
     one = sweep.member_config(sw, cfg, sw.members(1)[0])
     assert one.train.lr == pytest.approx(3e-4) and one.train.encoder_lr == pytest.approx(3e-5)
     assert dict(one.train.lr_groups) == {"heads": pytest.approx(6e-4)} and one.policy.eta == 0.01
+
+
+def test_a_swept_teacher_checkpoint_is_refused(tmp_path):
+    """A student distils one model: a teacher run of train.sweep (M members, member 0 one value among
+    them) would be taken silently as its first value."""
+    from secd_jax import checkpoint, config as config_lib, experiment
+
+    teacher = config_lib.from_preset("quickstart", ["policy_name=dp", 'train.sweep={"train.lr_scale": [0.5, 2.0]}'])
+    path = checkpoint.save(tmp_path / "teacher", 1, {"x": np.zeros(2, np.float32)}, config=config_lib.to_dict(teacher))
+    student = config_lib.from_preset("quickstart", ["policy_name=onedp", f"teacher_checkpoint={path}"])
+    with pytest.raises(ValueError, match="is a sweep of 2 models"):
+        experiment.load_teacher(student, {"state": (5,)}, 3)
+
+
+def test_member_of_gives_a_members_values_seed_and_config():
+    """What `secd diagnose --seed-index m` reads a swept run's settings from (eta of the member, not of
+    the base config: its alignment targets depend on it)."""
+    cfg, _ = _setup()
+    cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, seeds=2, sweep={"policy.eta": [0.01, 0.3]}))
+    info, one = sweep.member_of(cfg, 3)  # value-major: (eta 0.3, seed 1)
+    assert info == {"values": {"policy.eta": 0.3}, "seed": 1} and one.policy.eta == 0.3
+    assert sweep.member_of(cfg, 0)[1].policy.eta == 0.01
+    with pytest.raises(ValueError, match=r"\[0, 3\]"):
+        sweep.member_of(cfg, 4)

@@ -170,8 +170,9 @@ class SECDConfig(BackboneFields):
 
     def unused_fields(self) -> tuple[str, ...]:
         """The fields this configuration's training and sampling never read (A has no heads, A and B no
-        learned clock, only D and B alignment losses; the neighbour settings need positives='neighbors'),
-        so a results table does not list them as its settings."""
+        learned clock, only D and B alignment losses, eta needs a nonzero alignment weight; the neighbour
+        settings need positives='neighbors', the kernel's temperature P > 1), so a results table does not
+        list them as its settings and a sweep refuses them."""
         unused = set()
         if not self.uses_heads:
             unused |= {"num_knots", "curve_head_init"}
@@ -181,10 +182,15 @@ class SECDConfig(BackboneFields):
             unused.add("lambda_clock")
         if not self.uses_curve_loss:
             unused |= {"lambda_curve", "num_curve_samples"}
-        if not (self.uses_clock_loss or self.uses_curve_loss):
+        lam_clock, lam_curve = self.effective_lambdas
+        if lam_clock == 0 and lam_curve == 0:  # no alignment term enters the loss: no targets are made
             unused.add("eta")
+        if lam_curve == 0:
+            unused.add("num_curve_samples")
         if self.positives == "paired":
             unused |= {"positive_temperature", "positive_space", "neighbor_source"}
+        elif self.num_positives == 1:  # the paired chunk alone: its kernel weight is 1 at any temperature
+            unused.add("positive_temperature")
         return tuple(sorted(unused))
 
 
