@@ -267,11 +267,20 @@ class GridSpec:
                 if missing:
                     raise ValueError(f"eval condition {cond.name!r}: axis {axis!r} has no label(s) {missing}; labels: "
                                      f"{', '.join(axes[axis].labels)}")
+        configs = {}
         for cell in self.cells():
-            cfg = cell_config(self, cell)
+            cfg = configs[cell.id] = cell_config(self, cell)
+            if cfg.train.sweep:
+                _check_cell_sweep(self, cell, cfg)
             if not cell.teacher_only:
                 for cond in self.conditions(cell):
                     condition_config(self, cell, cond, cfg)
+        for cell in self.cells():
+            if cell.teacher and configs[cell.teacher].train.sweep:
+                raise ValueError(f"grid {self.name!r} cell {cell.id!r} distils from cell {cell.teacher!r}, which is a "
+                                 "sweep (train.sweep): a student needs ONE teacher model; sweep the teacher's method "
+                                 "in a grid of its own, or give train.sweep to the student cells only (an axis label's "
+                                 "overrides)")
 
     def conditions(self, cell: "Cell") -> tuple[Condition, ...]:
         """The eval conditions that apply to `cell` (none to a teacher-only cell)."""
@@ -340,7 +349,9 @@ class GridSpec:
             ov = METHODS.get(name) or TEACHER_METHODS[name]
             return ov[1:] if _family(name) == preset_family else ov
 
-        coords, overrides = [], list(self.base)
+        # an implicit teacher trains one model per seed for its students to distil: never the base's sweep
+        overrides = [o for o in self.base if not (teacher_only and o.split("=", 1)[0].strip() == "train.sweep")]
+        coords = []
         for axis, i in combo:
             label = axis.labels[i]
             if axis.name == "method" and method is not None:
@@ -390,6 +401,19 @@ def cell_config(spec: GridSpec, cell: Cell):
         path = shared_demos_dir(spec) / f"{cfg.task.name}-{digest}" / "demos.hdf5"
         cfg = dataclasses.replace(cfg, task=dataclasses.replace(cfg.task, demos=str(path)))
     return cfg
+
+
+def _check_cell_sweep(spec: GridSpec, cell: Cell, cfg) -> None:
+    """Refuse, when the spec loads, a train.sweep the cell's method cannot trace (e.g. a policy.* axis on
+    a DP cell) or values its config refuses, rather than when that cell's turn comes."""
+    from secd_jax import sweep as sweep_lib
+    from secd_jax.policies import registry
+
+    try:  # the check reads only the method's traced names and its config: any observation shape serves
+        policy = registry.make_policy(cfg.policy_name, cfg.policy, {"state": (1,)}, 1)
+        sweep_lib.check(sweep_lib.Sweep.parse(cfg.train.sweep), policy)
+    except (ValueError, TypeError) as exc:
+        raise ValueError(f"grid {spec.name!r} cell {cell.id!r}: train.sweep: {exc}") from None
 
 
 def condition_config(spec: GridSpec, cell: Cell, cond: Condition, cfg=None):
@@ -466,7 +490,17 @@ def _condition_done(cell: Cell, cond: Condition) -> bool:
         return False
     best = pathlib.Path(cell.run_dir) / "best.json"
     step = json.loads(best.read_text()).get("step") if best.exists() else None
-    return doc.get("overrides") == list(cond.overrides) and (step is None or doc.get("step") == step)
+    if not (doc.get("overrides") == list(cond.overrides) and (step is None or doc.get("step") == step)):
+        return False
+    # a swept cell's per-value bests: each must still be the step the condition evaluated
+    files = [f for f in doc.get("checkpoints", []) if f != "best.npz"]
+    if files:
+        seeds = len(doc["steps_per_member"]) // len(files)
+        for i, name in enumerate(files):
+            meta = (pathlib.Path(cell.run_dir) / name).with_suffix(".json")
+            if not meta.exists() or json.loads(meta.read_text()).get("step") != doc["steps_per_member"][i * seeds]:
+                return False
+    return True
 
 
 def cell_state(spec: GridSpec, cell: Cell) -> dict[str, Any]:
@@ -523,19 +557,52 @@ def _device() -> dict[str, str]:
     return {"device": str(getattr(d, "device_kind", d)), "platform": d.platform}
 
 
+def condition_checkpoint(cell: Cell) -> tuple[dict, dict, list[int], list[str]]:
+    """(arrays, metadata, step of each member, files) of what a cell's conditions evaluate: best.npz; for
+    a swept cell each value's own best (`best_value_<i>.npz`, `progress.Checkpointer`) stacked back in
+    member order under the run's config, so that every value is judged at ITS best step, as its unswept
+    cell would be (best.npz is the best mean over all values)."""
+    import numpy as np
+
+    from secd_jax import checkpoint, config as config_lib
+
+    run = pathlib.Path(cell.run_dir)
+    arrays, meta = checkpoint.load(run / "best.npz")
+    cfg = config_lib.from_dict(meta["config"])
+    if not cfg.train.sweep:
+        return arrays, meta, [int(meta["step"])] * cfg.train.members, ["best.npz"]
+    from secd_jax import sweep as sweep_lib
+
+    n_values = sweep_lib.Sweep.parse(cfg.train.sweep).num_values
+    files = [run / f"best_value_{i}.npz" for i in range(n_values)]
+    missing = [f.name for f in files if not f.exists()]
+    if missing:  # a run from before per-value bests: every value at the shared best step
+        _log(f"{cell.id}: no {missing[0]}...; its conditions evaluate best.npz (the best mean over all values)")
+        return arrays, meta, [int(meta["step"])] * cfg.train.members, ["best.npz"]
+    parts = [checkpoint.load(f) for f in files]
+    stacked = dict(arrays)
+    for k in arrays:
+        if k.startswith("state/"):
+            stacked[k] = np.concatenate([a[k] for a, _ in parts], axis=0)
+    steps = [int(m["step"]) for _, m in parts for _ in range(cfg.train.seeds)]
+    return stacked, meta, steps, [f.name for f in files]
+
+
 def evaluate_condition(cell: Cell, cond: Condition) -> dict[str, Any]:
-    """Every seed of the cell's best.npz under `cond`, in one compiled program -> eval_<name>.json."""
+    """Every seed of the cell's best checkpoint (`condition_checkpoint`) under `cond`, in one compiled
+    program -> eval_<name>.json."""
     import jax
 
-    from secd_jax import _io, checkpoint, config as config_lib, evaluate, experiment
+    from secd_jax import _io, config as config_lib, evaluate, experiment
 
-    path = pathlib.Path(cell.run_dir) / "best.npz"
-    arrays, meta = checkpoint.load(path)
+    arrays, meta, steps, files = condition_checkpoint(cell)
+    path = pathlib.Path(cell.run_dir) / files[0]
     cfg = experiment.eval_config(config_lib.from_dict(meta["config"]), cond.overrides)
     prep, params = experiment.trained_policies(cfg, arrays, where=str(path))
     seeds_rollout = evaluate.over_seeds(evaluate.make_rollout(prep.env, prep.planner, cfg.eval))
     per_seed = experiment.evaluate_seeds(prep, seeds_rollout, params, evaluate.episode_keys(cfg.eval))
     doc = {"condition": cond.name, "overrides": list(cond.overrides), "checkpoint": str(path), "step": int(meta["step"]),
+           "checkpoints": files, "steps_per_member": steps,
            "eval": config_lib.to_dict(cfg.eval), "env": config_lib.to_dict(cfg.task.env), **seeds_rollout.delay,
            "per_seed": per_seed, **_device(), "jax_device": str(jax.devices()[0])}
     _io.atomic_write_text(condition_path(cell, cond), json.dumps(doc, indent=1, default=float) + "\n")
@@ -816,6 +883,12 @@ def report_cells(spec: GridSpec) -> list[dict[str, Any]]:
     return out
 
 
+def _member_checkpoint(doc: Mapping[str, Any], member: int, seeds: int) -> str:
+    """The file a condition evaluated member `member` from: best.npz, or its value's best_value_<i>.npz."""
+    files = doc.get("checkpoints", ["best.npz"])
+    return files[0] if len(files) == 1 else files[member // seeds]
+
+
 def _condition_cells(spec, cell, st, task, res, label, values, members) -> list[dict[str, Any]]:
     """The cells of `cell`'s evaluated conditions over best.npz, for its `members` (a sweep's value
     combination `values`, or every seed)."""
@@ -827,6 +900,7 @@ def _condition_cells(spec, cell, st, task, res, label, values, members) -> list[
             continue
         doc = json.loads(condition_path(cell, cond).read_text())
         per = [doc["per_seed"][m] for m in members]
+        steps = [int(doc.get("steps_per_member", [doc["step"]] * len(doc["per_seed"]))[m]) for m in members]
         rates = [r["success_rate"] for r in per]
         rate, ci = stats.pooled_interval([r["successes"] for r in per], [r["episodes"] for r in per])
         mean, std = _mean_std(rates)
@@ -845,15 +919,16 @@ def _condition_cells(spec, cell, st, task, res, label, values, members) -> list[
         out.append({
             **cups,
             "task": task, "method": cell.method, "seeds": len(per), "episodes": int(per[0]["episodes"]),
-            "steps": int(doc["step"]),
-            "per_seed": [{"best": r["success_rate"], "best_step": int(doc["step"]), "best_ci95": r["success_ci95"],
-                          "final_five_mean": r["success_rate"], "curve": [[int(doc["step"]), r["success_rate"]]]}
-                         for r in per],
+            "steps": max(steps),
+            "per_seed": [{"best": r["success_rate"], "best_step": st, "best_ci95": r["success_ci95"],
+                          "final_five_mean": r["success_rate"], "curve": [[st, r["success_rate"]]]}
+                         for r, st in zip(per, steps)],
             "best_mean": mean, "best_std": std, "final_five_mean": mean, "final_five_std": std,
             "eval": {**ev, "condition": cond.name, "overrides": list(cond.overrides), "env": doc["env"]},
             "nfe": res["nfe"], "pooled_best": rate, "pooled_best_ci95": list(ci),
             "grid": {"cell": label, "coords": dict(cell.coords), "condition": cond.name,
-                     "checkpoint": "best.npz", **({"cell_id": cell.id, "sweep_values": values} if values else {})},
+                     "checkpoint": _member_checkpoint(doc, members[0], len(per)),
+                     **({"cell_id": cell.id, "sweep_values": values} if values else {})},
             **({"sweep_values": values} if values else {}),
         })
     return out

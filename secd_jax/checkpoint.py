@@ -87,11 +87,8 @@ def save(
     """Write checkpoint `step` of `tree` (TrainState + normalisers, any pytree) atomically."""
     run = pathlib.Path(run_dir)
     run.mkdir(parents=True, exist_ok=True)
-    arrays = flatten(tree)
     name = f"ckpt_{int(step):08d}"
-    meta = {"format": FORMAT, "step": int(step), "config": config, "metrics": dict(metrics or {}), "leaves": sorted(arrays)}
-    _atomic_json(run / f"{name}.json", meta)
-    _atomic_write_bytes(run / f"{name}.npz", lambda fh: np.savez(fh, **arrays))
+    meta = write(run / f"{name}.npz", step, tree, config=config, metrics=metrics)
     if is_best:
         tmp = _io.temp_path(run / "best.npz")
         shutil.copyfile(run / f"{name}.npz", tmp)
@@ -101,6 +98,20 @@ def save(
     _atomic_json(run / "last.json", {"checkpoint": name, "step": int(step)})
     _prune(run, keep_last)
     return run / f"{name}.npz"
+
+
+def write(path: str | os.PathLike, step: int, tree: Any, *, config: Mapping[str, Any],
+          metrics: Mapping[str, Any] | None = None, **extra) -> dict:
+    """Write one checkpoint file pair, `path` (.npz) and its .json metadata (`extra` keys added),
+    atomically, outside the ckpt_* sequence (a swept run's per-value best); returns the metadata."""
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    arrays = flatten(tree)
+    meta = {"format": FORMAT, "step": int(step), "config": config, "metrics": dict(metrics or {}), "leaves": sorted(arrays),
+            **extra}
+    _atomic_json(path.with_suffix(".json"), meta)
+    _atomic_write_bytes(path, lambda fh: np.savez(fh, **arrays))
+    return meta
 
 
 def _prune(run: pathlib.Path, keep_last: int) -> None:

@@ -353,6 +353,9 @@ def load_teacher(cfg: config_lib.ExperimentConfig, obs_spec, action_dim: int):
     path = pathlib.Path(cfg.teacher_checkpoint)
     arrays, meta = checkpoint.load(path)
     tcfg = config_lib.from_dict(meta["config"])
+    if tcfg.train.sweep:
+        raise ValueError(f"{path} is a sweep of {tcfg.train.members} models (train.sweep); a student distils ONE "
+                         "teacher: train the teacher without train.sweep")
     if tcfg.policy_name != needed:
         raise ValueError(f"{path} is a {tcfg.policy_name!r} run; {cfg.policy_name!r} needs a {needed!r} teacher")
     if tcfg.task.name != cfg.task.name:
@@ -367,6 +370,20 @@ def load_teacher(cfg: config_lib.ExperimentConfig, obs_spec, action_dim: int):
     state = restore_state(arrays, teacher, tcfg.train, where=str(path))
     log(f"teacher: {tcfg.policy_name} from {path} (step {meta['step']})")
     return _seed_params(state, 0)
+
+
+def sweep_values(cfg: config_lib.ExperimentConfig, swept) -> list[dict[str, Any]]:
+    """A swept run's value combinations for its per-value best checkpoints (`progress.Checkpointer`):
+    [{'members': [indices], 'values': {name: value}, 'config': the unswept config dict (that value, its
+    seeds, no sweep)}], value-major as the members train."""
+    out = []
+    seeds = cfg.train.seeds
+    for i, combo in enumerate(swept.combinations()):
+        one = sweep_lib.member_config(swept, cfg, {"values": combo})
+        one = dataclasses.replace(one, train=dataclasses.replace(one.train, sweep=()))
+        out.append({"members": list(range(i * seeds, (i + 1) * seeds)), "config": config_lib.to_dict(one),
+                    "values": {k: list(v) if isinstance(v, tuple) else v for k, v in combo.items()}})
+    return out
 
 
 def restore_state(arrays, policy, train_cfg, *, where: str) -> train.TrainState:
@@ -397,7 +414,7 @@ def resume_differences(saved: dict[str, Any], current: dict[str, Any]) -> list[s
 
 
 # Settings inside config.STATE_SECTIONS that a resumed run may change.
-RESUMABLE_CHANGES = ("train.devices",)
+RESUMABLE_CHANGES = ("train.devices", "train.flat_update")  # neither shapes the saved state
 
 
 # What a run writes into its directory: a folder holding only these (a start that died before its
@@ -449,7 +466,7 @@ def check_before_writing(cfg: config_lib.ExperimentConfig, run_dir: pathlib.Path
     if run_dir.is_file():
         raise ValueError(f"run.out_dir {run_dir} is a file, not a directory")
     if run_dir.is_dir() and not (run_dir / "last.json").exists() and not cfg.run.overwrite:
-        foreign = sorted(p.name for p in run_dir.iterdir() if p.name not in RUN_FILES and not p.name.startswith("ckpt_"))
+        foreign = sorted(p.name for p in run_dir.iterdir() if p.name not in RUN_FILES and not p.name.startswith(("ckpt_", "best_value_")))
         if foreign:
             raise ValueError(f"run.out_dir {run_dir} is not empty and holds no run ({', '.join(foreign[:5])}"
                              f"{' ...' if len(foreign) > 5 else ''}); choose another folder or pass run.overwrite=true")
@@ -544,10 +561,11 @@ def run(cfg: config_lib.ExperimentConfig) -> dict[str, Any]:
     callback = progress.compose(
         tcfg.steps_per_iter, tcfg.steps,
         metrics_log,
-        progress.DivergenceGuard(cfg.run.max_skipped_fraction, every=cfg.run.log_every, log=log),
+        progress.DivergenceGuard(cfg.run.max_skipped_fraction, every=cfg.run.log_every, log=log, swept=swept is not None),
         evaluator,
         *([progress.Checkpointer(run_dir, every=cfg.run.checkpoint_every, keep_last=cfg.run.keep_last, config=cfg_dict,
-                                 normalizers={"obs": obs_norm, "action": action_norm}, evaluator=evaluator)]
+                                 normalizers={"obs": obs_norm, "action": action_norm}, evaluator=evaluator,
+                                 values=None if swept is None else sweep_values(cfg, swept))]
           if main else []))
 
     t0 = time.time()

@@ -96,15 +96,25 @@ class MetricsLog:
 @dataclasses.dataclass
 class DivergenceGuard:
     """Stops a run whose seeds skip more than `max_fraction` of their updates as non-finite (their
-    checkpoints then end at the last healthy one); warns, every `every` iterations, while any are."""
+    checkpoints then end at the last healthy one); warns, every `every` iterations, while any are. In a
+    sweep (`swept`) it stops only when every member has, and warns naming the diverged members."""
 
     max_fraction: float
     every: int
     log: Callable[[str], None]
+    swept: bool = False  # a sweep: stop only when every member has diverged
 
     def __call__(self, iteration: int, step: int, state, metrics: dict, last: bool) -> None:
         skipped = _skipped(state)
-        if np.any(skipped / max(step, 1) > self.max_fraction):
+        over = skipped / max(step, 1) > self.max_fraction
+        if self.swept and over.any() and not over.all():
+            # a sweep's diverged members (an aggressive lr_scale, say) keep their last finite state: the
+            # others, other values, train on; the run stops only when every member has diverged
+            if _due(iteration, self.every, last):
+                self.log(f"warning: step {step}: members {np.flatnonzero(over).tolist()} of the sweep diverged "
+                         f"({skipped[over].tolist()} updates skipped as non-finite); the other members train on")
+            return
+        if np.any(over):
             raise TrainingDiverged(
                 f"training diverged: {skipped.tolist()} of {step} updates per seed were skipped as non-finite "
                 f"(more than run.max_skipped_fraction {self.max_fraction:g}); lower train.lr or set "
@@ -149,13 +159,28 @@ class Evaluator:
 
 class Checkpointer:
     """Saves {'state', 'normalizers'} every `every` iterations (and at the last), keeping `keep_last`;
-    a checkpoint whose iteration evaluated a new best seed-mean success is also written as best.npz."""
+    a checkpoint whose iteration evaluated a new best seed-mean success is also written as best.npz.
+
+    values: a swept run's value combinations, [{'members': [indices], 'values': {name: value}, 'config':
+    the unswept config dict of that value with its seeds}] (`experiment.run`). best.npz then holds the
+    best mean over ALL members, which mixes values; each combination i also gets `best_value_<i>.npz`
+    when ITS seed-mean improves: that value's members only, under its own config, i.e. the best.npz
+    its unswept run would have written (`secd eval`, a teacher, a grid condition read it as such)."""
 
     def __init__(self, run_dir: pathlib.Path, *, every: int, keep_last: int, config: dict, normalizers: dict,
-                 evaluator: Evaluator):
+                 evaluator: Evaluator, values: Sequence[dict] | None = None):
         self.run_dir, self.every, self.keep_last = run_dir, every, keep_last
         self.config, self.normalizers, self.evaluator = config, normalizers, evaluator
         self.best = max([h[-1]["success_rate"] for h in evaluator.history if h] or [-1.0])
+        self.values = list(values or ())
+        self.value_best = [self._resumed_value_best(i) for i in range(len(self.values))]
+
+    def _resumed_value_best(self, i: int) -> float:
+        meta = self.run_dir / f"best_value_{i}.json"
+        try:
+            return float(json.loads(meta.read_text())["value_mean"])
+        except (OSError, ValueError, KeyError, TypeError):
+            return -1.0
 
     def __call__(self, iteration: int, step: int, state, metrics: dict, last: bool) -> None:
         if not _due(iteration, self.every, last):
@@ -167,3 +192,16 @@ class Checkpointer:
             self.best = mean_rate
         checkpoint.save(self.run_dir, step, {"state": state, "normalizers": self.normalizers}, config=self.config,
                         metrics={"eval_history": history}, keep_last=self.keep_last, is_best=is_best)
+        if not (self.values and self.evaluator.evaluated):
+            return
+        for i, v in enumerate(self.values):
+            members = v["members"]
+            rate = float(np.mean([history[m][-1]["success_rate"] for m in members]))
+            if rate <= self.value_best[i]:
+                continue
+            self.value_best[i] = rate
+            lo, hi = members[0], members[-1] + 1  # value-major: a value's members are contiguous
+            mine = jax.tree.map(lambda x: x[lo:hi], state)
+            checkpoint.write(self.run_dir / f"best_value_{i}.npz", step, {"state": mine, "normalizers": self.normalizers},
+                             config=v["config"], metrics={"eval_history": [history[m] for m in members]},
+                             value_mean=rate, sweep_values=v["values"], swept_run_members=list(members))

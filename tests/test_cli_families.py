@@ -163,6 +163,13 @@ def test_secd_sweep_trains_its_values_in_one_run_and_reports_them_by_value(workd
     capsys.readouterr()
     assert cli.main(["eval", f"--checkpoint={run / 'best.npz'}", "--seed-index=3", f"--json={run / 'm3.json'}"]) == 0
     assert json.loads((run / "m3.json").read_text())["episodes"] == results["final_eval"][3]["episodes"]
+    # each value's own best: an unswept 2-seed checkpoint of that value, evaluated like any run's best.npz
+    meta = json.loads((run / "best_value_1.json").read_text())
+    assert meta["sweep_values"] == {"policy.lambda_clock": 2.0} and meta["swept_run_members"] == [2, 3]
+    assert meta["config"]["policy"]["lambda_clock"] == 2.0 and meta["config"]["train"]["seeds"] == 2
+    assert meta["config"]["train"]["sweep"] == []
+    assert cli.main(["eval", f"--checkpoint={run / 'best_value_1.npz'}", "--seed-index=1",
+                     f"--json={run / 'v1.json'}"]) == 0
     # a field the method cannot trace is refused before anything trains
     root, demos, tiny = workdir
     capsys.readouterr()

@@ -11,6 +11,7 @@ import csv
 import json
 import pathlib
 
+import numpy as np
 import pytest
 
 from experiments import grid
@@ -371,3 +372,63 @@ def test_a_swept_cell_reports_one_row_per_value_over_its_own_members(tmp_path):
     assert low["pooled_best"] == pytest.approx(0.2) and high["seeds"] == 2
     assert high["grid"]["sweep_values"] == {"policy.lambda_clock": 1.0} and high["grid"]["cell_id"] == "secd-D"
     assert rows[("secd-D[lambda_clock=1.0]", "delay1")]["best_mean"] == pytest.approx(0.2)  # members 2, 3 reversed
+
+
+def test_a_base_sweep_is_checked_against_every_cell_when_the_spec_loads():
+    """A policy.* sweep that a cell's method cannot trace fails at load, naming the cell, not when that
+    cell's turn comes; an implicit teacher never inherits the base's sweep; a sweep on a teacher cell
+    whose student distils from it is refused."""
+    lam = 'train.sweep={"policy.lambda_clock": [0.01, 1.0]}'
+    with pytest.raises(ValueError, match=r"cell 'dp-ddim16'.*train.sweep.*traces only"):
+        grid.GridSpec.from_dict(_spec(axes={"method": ["secd-D", "dp-ddim16"]}, base=BASE + [lam]))
+    lr = 'train.sweep={"train.lr_scale": [0.5, 2.0]}'
+    spec = grid.GridSpec.from_dict(_spec(axes={"method": ["onedp-s"]}, base=BASE + [lr]))
+    cells = {c.id: c for c in spec.cells()}
+    student = cells["onedp-s"]
+    teacher = cells[student.teacher]
+    assert teacher.teacher_only and grid.cell_config(spec, teacher).train.sweep == ()
+    assert grid.cell_config(spec, student).train.members == 4
+    with pytest.raises(ValueError, match="distils from cell 'dp-ddim16', which is a sweep"):
+        grid.GridSpec.from_dict(_spec(axes={"method": ["onedp-s", "dp-ddim16"]}, base=BASE + [lr]))
+
+
+def test_a_swept_cells_conditions_evaluate_each_value_at_its_own_best(tmp_path):
+    """best.npz of a sweep is the best mean over all values; a condition evaluates value i from its own
+    best_value_<i>.npz (its step, its members), stacked back in member order, and the report says so."""
+    from secd_jax import checkpoint, config as config_lib
+
+    spec = grid.GridSpec.from_dict(_spec(axes={"method": ["secd-D"]}, seeds=2, out_dir=str(tmp_path / "g"),
+                                         base=BASE + ['train.sweep={"policy.lambda_clock": [0.01, 1.0]}']))
+    (cell,) = spec.cells()
+    run = pathlib.Path(cell.run_dir)
+    norm = {"obs": {"x": np.ones(1)}}
+    checkpoint.write(run / "best.npz", 4, {"state": {"w": np.arange(4.0)[:, None]}, "normalizers": norm},
+                     config=config_lib.to_dict(grid.cell_config(spec, cell)))
+    arrays, meta, steps, files = grid.condition_checkpoint(cell)
+    assert files == ["best.npz"] and steps == [4] * 4  # no per-value bests (an older run): the shared one
+    for i in (0, 1):
+        checkpoint.write(run / f"best_value_{i}.npz", 2 + i, {"state": {"w": np.full((2, 1), 10.0 * (i + 1))},
+                                                              "normalizers": norm}, config={})
+    arrays, meta, steps, files = grid.condition_checkpoint(cell)
+    assert arrays["state/w"][:, 0].tolist() == [10, 10, 20, 20] and meta["step"] == 4
+    assert steps == [2, 2, 3, 3] and files == ["best_value_0.npz", "best_value_1.npz"]
+    assert arrays["normalizers/obs/x"].tolist() == [1.0]
+    # the report: each value's rows at its own step and file
+    (run / "metrics.jsonl").write_text(json.dumps({"kind": "eval", "step": 4, "per_seed": [
+        {"episodes": 10, "successes": 5, "success_rate": 0.5, "success_ci95": [0.2, 0.8]}] * 4}) + "\n")
+    (run / "results.json").write_text(json.dumps({"task": "cup_place", "steps": 4, "nfe": 1}))
+    (run / "config.json").write_text(json.dumps(config_lib.to_dict(grid.cell_config(spec, cell))))
+    cond = spec.conditions(cell)[0]
+    per = [{"episodes": 10, "successes": 5, "success_rate": 0.5, "success_ci95": [0.2, 0.8]}] * 4
+    grid.condition_path(cell, cond).write_text(json.dumps({
+        "overrides": list(cond.overrides), "step": 4, "per_seed": per, "env": {}, "checkpoints": files,
+        "steps_per_member": steps, "eval": {"n_execute": 8, "inference_delay": 1, "episode_length": None, "seed": 0}}))
+    assert grid._condition_done(cell, cond)
+    rows = {(c["grid"]["cell"], c["grid"]["condition"]): c for c in grid.report_cells(spec)}
+    high = rows[("secd-D[lambda_clock=1.0]", "delay1")]
+    assert high["steps"] == 3 and [s["best_step"] for s in high["per_seed"]] == [3, 3]
+    assert high["grid"]["checkpoint"] == "best_value_1.npz"
+    assert rows[("secd-D[lambda_clock=0.01]", "delay1")]["grid"]["checkpoint"] == "best_value_0.npz"
+    # a value's best moved on (a resumed cell): the condition is stale
+    checkpoint.write(run / "best_value_1.npz", 5, {"state": {"w": np.zeros((2, 1))}, "normalizers": norm}, config={})
+    assert not grid._condition_done(cell, cond)

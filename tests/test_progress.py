@@ -80,3 +80,51 @@ def test_an_evaluation_that_misses_a_seed_is_refused(tmp_path):
     with pytest.raises(ValueError, match="1 seed summaries for 2 trained seeds"):
         ev(1, 10, _state([0, 0]), {}, False)
     log.close()
+
+
+def test_a_sweeps_diverged_members_do_not_stop_the_others():
+    logged = []
+    guard = progress.DivergenceGuard(0.5, every=1, log=logged.append, swept=True)
+    guard(1, 100, _state([0, 60, 0, 0]), {}, False)  # member 1 (an aggressive lr_scale, say) diverged
+    assert "members [1] of the sweep diverged" in logged[-1]
+    with pytest.raises(progress.TrainingDiverged):
+        guard(2, 200, _state([101, 120, 150, 199]), {}, False)  # every member: stop
+
+
+def test_a_sweep_writes_each_values_own_best_with_that_values_members_and_config(tmp_path):
+    """Members value-major: value 0 = members 0, 1; value 1 = members 2, 3. best.npz follows the mean of
+    all four; best_value_<i>.npz follows value i's own mean and holds only its members."""
+    from secd_jax import checkpoint
+
+    rates = iter([(0.1, 0.1, 0.9, 0.9), (0.5, 0.5, 0.1, 0.1), (0.3, 0.3, 0.95, 0.95)])  # all: 0.5, 0.3, 0.625
+
+    def evaluate_seeds(state):
+        return [{"success_rate": r, "success_ci95": [0, 1], "episodes": 10} for r in next(rates)]
+
+    log = progress.MetricsLog(tmp_path / "m.jsonl", every=1, append=False)
+    ev = progress.Evaluator(evaluate_seeds, 4, every=1, metrics_log=log, log=lambda m: None)
+    values = [{"members": [0, 1], "values": {"policy.eta": 0.01}, "config": {"v": 0}},
+              {"members": [2, 3], "values": {"policy.eta": 0.3}, "config": {"v": 1}}]
+    ck = progress.Checkpointer(tmp_path, every=1, keep_last=5, config={"all": True}, normalizers={"n": np.ones(2)},
+                               evaluator=ev, values=values)
+    cb = progress.compose(10, 30, ev, ck)
+    for it in (1, 2, 3):
+        # the member index in every entry, so the slice each file holds can be read back
+        cb(it, {"w": jnp.arange(4.0)[:, None] * jnp.ones((4, 3)) + it, "skipped": jnp.zeros(4)}, {})
+    log.close()
+    best0, meta0 = checkpoint.load(tmp_path / "best_value_0.npz")
+    best1, meta1 = checkpoint.load(tmp_path / "best_value_1.npz")
+    assert meta0["step"] == 20 and meta0["value_mean"] == 0.5 and meta0["config"] == {"v": 0}  # value 0 best at 20
+    assert meta1["step"] == 30 and meta1["value_mean"] == 0.95 and meta1["config"] == {"v": 1}  # value 1 best at 30
+    np.testing.assert_array_equal(best0["state/w"][:, 0], [0 + 2, 1 + 2])  # members 0, 1 at iteration 2
+    np.testing.assert_array_equal(best1["state/w"][:, 0], [2 + 3, 3 + 3])  # members 2, 3 at iteration 3
+    assert meta1["sweep_values"] == {"policy.eta": 0.3} and meta1["swept_run_members"] == [2, 3]
+    assert json.loads((tmp_path / "best.json").read_text())["step"] == 30  # the mean of all: 0.625 at 30
+    # resumed: value 0's best (0.5) is not beaten by 0.4
+    ev2 = progress.Evaluator(lambda st: [{"success_rate": 0.4, "success_ci95": [0, 1]}] * 4, 4, every=1,
+                             metrics_log=progress.MetricsLog(tmp_path / "m2.jsonl", every=1, append=False),
+                             log=lambda m: None, history=ev.history)
+    ck2 = progress.Checkpointer(tmp_path, every=1, keep_last=5, config={}, normalizers={}, evaluator=ev2, values=values)
+    assert ck2.value_best == [0.5, 0.95]
+    progress.compose(10, 40, ev2, ck2)(4, {"w": jnp.zeros((4, 3)), "skipped": jnp.zeros(4)}, {})
+    assert checkpoint.load(tmp_path / "best_value_0.npz")[1]["step"] == 20
