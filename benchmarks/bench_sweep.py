@@ -12,7 +12,10 @@ case's figure is its median round):
               hyperparameters traced so the value changes nothing), run M times per round. Separate
               `secd train` runs would also compile once per value: `compile_s` of the 1-member program
               gives that cost, left out of the ratio.
-  seeds_N     `--seed-counts` (1, 2, 4, 8): N seeds of one configuration in one program (item 4).
+  seeds_N/I   `--seed-counts` (1, 2, 4, 8): N seeds of one configuration in one program (item 4), for
+              each convolution implementation I of `--seed-impls` (xla, im2col): under vmap over seeds
+              an XLA convolution with per-seed weights becomes ONE grouped convolution
+              (feature_group_count = N, forward and both gradients), im2col a batched matrix product.
 samples/s = members x batch x K candidates x steps / time; sweep_speedup = swept / sequential samples/s.
 A GPU run without --out writes benchmarks/results/sweep_gpu_<chip>.json and the summary row
 sweep_8x4_speedup. Run from the repository root.
@@ -21,6 +24,7 @@ sweep_8x4_speedup. Run from the repository root.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import pathlib
 import sys
@@ -38,6 +42,9 @@ def _parse(argv):
     p.add_argument("--steps-per-iter", type=int, default=20)
     p.add_argument("--rounds", type=int, default=3)
     p.add_argument("--dtype", default="bfloat16", choices=["float32", "bfloat16"])
+    p.add_argument("--conv-impl", default="auto", choices=["auto", "xla", "im2col"],
+                   help="NetworkConfig.conv_impl of the swept and sequential cases")
+    p.add_argument("--seed-impls", default="xla,im2col", help="conv_impl of the seeds_N cases, a set each")
     p.add_argument("--out", default="")
     p.add_argument("--quick", action="store_true", help="CPU smoke test: tiny network, 2 values x 2 seeds, seeds 1,2")
     a = p.parse_args(argv)
@@ -66,9 +73,13 @@ def main(argv=None) -> int:
 
     dev = jax.devices()[0]
     cpu = dev.platform == "cpu"
-    net = NetworkConfig(down_dims=(16, 32), embed_dim=16, n_groups=8) if a.quick else \
-        NetworkConfig(compute_dtype=None if a.dtype == "float32" else a.dtype, fuse_film=True)
+    net = NetworkConfig(down_dims=(16, 32), embed_dim=16, n_groups=8, conv_impl=a.conv_impl) if a.quick else \
+        NetworkConfig(compute_dtype=None if a.dtype == "float32" else a.dtype, fuse_film=True, conv_impl=a.conv_impl)
     pol, cfg, ds, sampler = training_setup(net, batch=a.batch, steps_per_iter=a.steps_per_iter)
+    seed_impls = [i for i in a.seed_impls.split(",") if i]
+    bad = [i for i in seed_impls if i not in ("xla", "im2col")]
+    if bad:
+        raise SystemExit(f"--seed-impls: {bad} (xla, im2col)")
     k = pol.cfg.num_candidates
     values = [float(v) for v in np.geomspace(0.01, 1.0, a.values)] if a.values > 1 else [1.0]
     sw = sweep.check(sweep.Sweep.parse({"policy.lambda_clock": values}), pol)
@@ -99,9 +110,12 @@ def main(argv=None) -> int:
     one_it = train.make_seeded_iteration(pol, cfg, sampler, swept=True)
     one_hp = [({n: v[m:m + 1] for n, v in hp.items()},) for m in range(m_all)]
     add("sequential", m_all, one_it, lambda: train.init_states(pol, cfg, key, seed_index[:1]), one_hp)
-    for n in [int(c) for c in a.seed_counts.split(",") if c]:
-        add(f"seeds_{n}", n, train.make_seeded_iteration(pol, cfg, sampler),
-            lambda n=n: train.init_states(pol, cfg, key, np.arange(n)), [()])
+    for impl in seed_impls:
+        ipol, icfg, _, isampler = training_setup(dataclasses.replace(net, conv_impl=impl), batch=a.batch,
+                                                 steps_per_iter=a.steps_per_iter)
+        for n in [int(c) for c in a.seed_counts.split(",") if c]:
+            add(f"seeds_{n}/{impl}", n, train.make_seeded_iteration(ipol, icfg, isampler),
+                lambda n=n, ipol=ipol, icfg=icfg: train.init_states(ipol, icfg, key, np.arange(n)), [()])
     for r in range(a.rounds):
         for name, c in cases.items():
             t0 = time.perf_counter()
@@ -116,6 +130,7 @@ def main(argv=None) -> int:
     out = {"benchmark": "a hyperparameter sweep as one program (secd_jax.sweep) against its runs one after another",
            "commit": git_commit(ROOT), "device": getattr(dev, "device_kind", dev.platform), "platform": dev.platform,
            "jax": jax.__version__, "network": list(net.down_dims), "dtype": None if a.quick else a.dtype,
+           "conv_impl": net.resolved_conv_impl(), "seed_impls": seed_impls,
            "batch": a.batch, "num_candidates": k, "steps_per_iter": spi, "rounds": a.rounds,
            "sweep": {"axis": "policy.lambda_clock", "values": values, "seeds": a.seeds, "members": m_all},
            "quick": bool(a.quick), "cases": {}, "failed": failed}
@@ -128,9 +143,12 @@ def main(argv=None) -> int:
     cs = out["cases"]
     out["sweep_speedup"] = (cs["swept"]["samples_per_s"] / cs["sequential"]["samples_per_s"]
                             if "swept" in cs and "sequential" in cs else None)
-    base = [n for n in cs if n.startswith("seeds_")]
-    if "seeds_1" in cs:
-        out["seed_cost_vs_one_seed"] = {n: cs[n]["round_s_median"] / cs["seeds_1"]["round_s_median"] for n in base}
+    out["seed_cost_vs_one_seed"] = {}  # {impl: {seeds_N: time of N seeds / time of 1 seed, same impl}}
+    for impl in seed_impls:
+        one = cs.get(f"seeds_1/{impl}")
+        if one:
+            out["seed_cost_vs_one_seed"][impl] = {n.split("/")[0]: c["round_s_median"] / one["round_s_median"]
+                                                  for n, c in cs.items() if n.startswith("seeds_") and n.endswith("/" + impl)}
     text = json.dumps(out, indent=1)
     print(text)
     path = pathlib.Path(a.out) if a.out else None if (a.quick or cpu) else \

@@ -160,8 +160,12 @@ def test_bench_backends(tmp_path, results_untouched):
 def test_bench_sweep(tmp_path, results_untouched):
     res = _run("bench_sweep", tmp_path / "sweep.json")
     assert res["failed"] == {} and res["sweep"]["members"] == 4 and res["quick"] is True
-    assert set(res["cases"]) == {"swept", "sequential", "seeds_1", "seeds_2"}
+    assert set(res["cases"]) == {"swept", "sequential", "seeds_1/xla", "seeds_2/xla", "seeds_1/im2col", "seeds_2/im2col"}
     for c in res["cases"].values():
         assert c["samples_per_s"] > 0 and len(c["rounds_s"]) == 2
     assert res["sweep_speedup"] == pytest.approx(res["cases"]["swept"]["samples_per_s"] / res["cases"]["sequential"]["samples_per_s"])
-    assert res["seed_cost_vs_one_seed"]["seeds_1"] == 1.0
+    for impl in ("xla", "im2col"):
+        cost = res["seed_cost_vs_one_seed"][impl]
+        assert cost["seeds_1"] == 1.0
+        assert cost["seeds_2"] == pytest.approx(res["cases"][f"seeds_2/{impl}"]["round_s_median"]
+                                                / res["cases"][f"seeds_1/{impl}"]["round_s_median"])

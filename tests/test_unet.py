@@ -163,6 +163,46 @@ def test_conv_impl_and_fused_film_agree(tiny_params):
     np.testing.assert_allclose(np.asarray(_apply(tiny_params, fused, sample, ts, cond)), ref, rtol=1e-5, atol=1e-5)
 
 
+def _conv_groups(jaxpr) -> list[int]:
+    """feature_group_count of every convolution in a jaxpr, sub-jaxprs (custom_vjp, pjit) included."""
+    found = []
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name == "conv_general_dilated":
+            found.append(eqn.params["feature_group_count"])
+        for v in eqn.params.values():
+            for sub in (v if isinstance(v, (tuple, list)) else (v,)):
+                inner = getattr(sub, "jaxpr", sub)
+                if hasattr(inner, "eqns"):
+                    found += _conv_groups(inner)
+    return found
+
+
+def test_vmapped_seeds_turn_xla_convolutions_into_grouped_ones_and_im2col_into_matmuls(tiny_params):
+    """Why N vmapped seeds can cost more than N single seeds (issue #15 item 4, bench_sweep's seeds_N/xla
+    against seeds_N/im2col): with per-seed weights, JAX batches lax.conv_general_dilated into ONE
+    grouped convolution (feature_group_count = N) in the forward pass and in both gradients; im2col has
+    no convolution, only matrix products with a batch dimension."""
+    seeds = 3
+    params = jax.tree.map(lambda x: jnp.stack([x] * seeds), tiny_params)
+    sample, ts, cond = _inputs(TINY)
+
+    def loss(p, impl):
+        return jnp.sum(unet.apply(p, dataclasses.replace(TINY, conv_impl=impl), sample, ts, cond) ** 2)
+
+    for impl in ("xla", "im2col"):
+        jaxpr = jax.make_jaxpr(jax.vmap(jax.grad(lambda p: loss(p, impl))))(params).jaxpr
+        groups = _conv_groups(jaxpr)
+        if impl == "xla":
+            # the first block's two convolutions read the shared (unbatched) input: their weights fold
+            # into the output channels (dense, groups 1), forward and weight gradient; every
+            # convolution of a per-seed activation is grouped
+            assert set(groups) == {1, seeds} and groups.count(1) <= 4 < groups.count(seeds), groups
+        else:
+            assert groups == [], groups
+    # one seed: dense convolutions
+    assert set(_conv_groups(jax.make_jaxpr(jax.grad(lambda p: loss(p, "xla")))(tiny_params).jaxpr)) == {1}
+
+
 def test_split_skip_equals_concatenation_float64(x64):
     """split_skip (two convs on x and the skip map instead of one on their concatenation) is the same
     function with the same parameters, for both conv implementations (float64, random parameters)."""
