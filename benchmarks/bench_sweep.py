@@ -46,6 +46,7 @@ def _parse(argv):
                    help="NetworkConfig.conv_impl of the swept and sequential cases")
     p.add_argument("--seed-impls", default="xla,im2col", help="conv_impl of the seeds_N cases, a set each")
     p.add_argument("--out", default="")
+    p.add_argument("--only-seeds", action="store_true", help="the seeds_N cases only (no swept / sequential pair)")
     p.add_argument("--quick", action="store_true", help="CPU smoke test: tiny network, 2 values x 2 seeds, seeds 1,2")
     a = p.parse_args(argv)
     if a.quick:
@@ -105,11 +106,12 @@ def main(argv=None) -> int:
                        "compile_plus_first_s": time.perf_counter() - t0, "rounds_s": []}
         print(f"{name}: compiled + first round {cases[name]['compile_plus_first_s']:.1f} s", file=sys.stderr, flush=True)
 
-    swept_it = train.make_seeded_iteration(pol, cfg, sampler, swept=True)
-    add("swept", m_all, swept_it, lambda: train.init_states(pol, cfg, key, seed_index), [(hp,)])
-    one_it = train.make_seeded_iteration(pol, cfg, sampler, swept=True)
-    one_hp = [({n: v[m:m + 1] for n, v in hp.items()},) for m in range(m_all)]
-    add("sequential", m_all, one_it, lambda: train.init_states(pol, cfg, key, seed_index[:1]), one_hp)
+    if not a.only_seeds:
+        swept_it = train.make_seeded_iteration(pol, cfg, sampler, swept=True)
+        add("swept", m_all, swept_it, lambda: train.init_states(pol, cfg, key, seed_index), [(hp,)])
+        one_it = train.make_seeded_iteration(pol, cfg, sampler, swept=True)
+        one_hp = [({n: v[m:m + 1] for n, v in hp.items()},) for m in range(m_all)]
+        add("sequential", m_all, one_it, lambda: train.init_states(pol, cfg, key, seed_index[:1]), one_hp)
     for impl in seed_impls:
         ipol, icfg, _, isampler = training_setup(dataclasses.replace(net, conv_impl=impl), batch=a.batch,
                                                  steps_per_iter=a.steps_per_iter)
