@@ -200,3 +200,17 @@ def test_named_policy_fields(policies):
     for v, pol in policies.items():
         assert pol.generate is not None and pol.backbone is None and not pol.internals and not pol.lr_groups
         assert pol.has_clock == (v in "CD") and (pol.horizon, pol.n_obs_steps) == (16, 2)
+
+
+def test_auto_convolutions_are_im2col_on_every_backend(monkeypatch):
+    """'auto' picks im2col on the GPU too: it was the faster there at batch-1 sampling and in training,
+    one seed or four vmapped (benchmarks/results/policy_gpu_h100.json, seeds_conv_impl_gpu_h100.json);
+    an explicit choice is kept."""
+    import jax
+
+    from secd_jax.policies import NetworkConfig
+
+    for backend in ("cpu", "gpu", "tpu"):
+        monkeypatch.setattr(jax, "default_backend", lambda b=backend: b)
+        assert NetworkConfig().resolved_conv_impl() == "im2col"
+        assert NetworkConfig(conv_impl="xla").resolved_conv_impl() == "xla"

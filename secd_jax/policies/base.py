@@ -59,9 +59,11 @@ class NetworkConfig:
     mlp_dims: optional state-MLP widths of the encoder (() = DP's low-dim convention).
     image_*: the ResNet image encoder (used only for image keys in the obs spec).
     compute_dtype: None/'float32' or 'bfloat16' (float32 params, bf16 matmuls/convs).
-    conv_impl: 'xla', 'im2col' (same numbers) or 'auto': im2col on CPU, where XLA's convolutions
-      inside `lax.scan`/while loops run several times slower than outside them, else 'xla'
-      (benchmarks/bench_policy.py measures both).
+    conv_impl: 'xla', 'im2col' (same numbers) or 'auto', the measured faster one: im2col on every
+      backend. On the CPU XLA's convolutions inside `lax.scan`/while loops run several times slower
+      than outside them; on the GPU im2col was the faster at batch-1 sampling and in training, and
+      under vmap over seeds an XLA convolution becomes one grouped convolution while im2col stays
+      batched matrix products (benchmarks/results/policy_gpu_h100.json, seeds_conv_impl_gpu_h100.json).
     fuse_film, split_skip: U-Net speed switches with the same function and parameters (see UNetConfig).
     """
 
@@ -91,9 +93,7 @@ class NetworkConfig:
             raise ValueError(f"NetworkConfig.compute_dtype must be one of {COMPUTE_DTYPES}; got {self.compute_dtype!r}")
 
     def resolved_conv_impl(self) -> str:
-        if self.conv_impl != "auto":
-            return self.conv_impl
-        return "im2col" if jax.default_backend() == "cpu" else "xla"
+        return "im2col" if self.conv_impl == "auto" else self.conv_impl
 
     def encoder_config(self, obs_spec, n_obs_steps: int) -> encoders.EncoderConfig:
         low = tuple((k, s[0]) for k, s in obs_spec if len(s) == 1)
