@@ -268,14 +268,15 @@ class GridSpec:
                     raise ValueError(f"eval condition {cond.name!r}: axis {axis!r} has no label(s) {missing}; labels: "
                                      f"{', '.join(axes[axis].labels)}")
         configs = {}
-        for cell in self.cells():
+        cells = self.cells()
+        for cell in cells:
             cfg = configs[cell.id] = cell_config(self, cell)
             if cfg.train.sweep:
                 _check_cell_sweep(self, cell, cfg)
             if not cell.teacher_only:
                 for cond in self.conditions(cell):
                     condition_config(self, cell, cond, cfg)
-        for cell in self.cells():
+        for cell in cells:
             if cell.teacher and configs[cell.teacher].train.sweep:
                 raise ValueError(f"grid {self.name!r} cell {cell.id!r} distils from cell {cell.teacher!r}, which is a "
                                  "sweep (train.sweep): a student needs ONE teacher model; sweep the teacher's method "

@@ -382,7 +382,7 @@ def sweep_values(cfg: config_lib.ExperimentConfig, swept) -> list[dict[str, Any]
         one = sweep_lib.member_config(swept, cfg, {"values": combo})
         one = dataclasses.replace(one, train=dataclasses.replace(one.train, sweep=()))
         out.append({"members": list(range(i * seeds, (i + 1) * seeds)), "config": config_lib.to_dict(one),
-                    "values": {k: list(v) if isinstance(v, tuple) else v for k, v in combo.items()}})
+                    "values": sweep_lib.plain_values(combo)})
     return out
 
 

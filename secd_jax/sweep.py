@@ -106,6 +106,11 @@ def _check_number(name: str, v: Any) -> None:
         raise ValueError(f"sweep axis {name!r}: {v!r} is not a finite float32 value (swept values are traced in float32)")
 
 
+def plain_values(values: Mapping[str, Any]) -> dict[str, Any]:
+    """{name: value} as JSON writes it (a tuple value, e.g. SECD's temperatures, as a list)."""
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in values.items()}
+
+
 def check(sw: Sweep, policy: Policy) -> Sweep:
     """Refuse names the policy does not trace, fields its configuration never reads (in any of the
     sweep's value combinations: e.g. eta while every combination has zero alignment weights), values
@@ -174,10 +179,10 @@ def results_by_value(sw: Sweep, seeds: int, per_member: Sequence[Mapping[str, An
     per_value = []
     for i, combo in enumerate(sw.combinations()):
         idx = list(range(i * seeds, (i + 1) * seeds))
-        per_value.append({"values": {k: list(v) if isinstance(v, tuple) else v for k, v in combo.items()},
+        per_value.append({"values": plain_values(combo),
                           "members": idx, "across_seeds": stats.seeds_report([per_member[m] for m in idx])})
     return {"axes": sw.to_dict(), "seeds": seeds,
-            "members": [{"values": {k: list(v) if isinstance(v, tuple) else v for k, v in m["values"].items()},
+            "members": [{"values": plain_values(m["values"]),
                          "seed": m["seed"]} for m in members],
             "per_value": per_value}
 
@@ -208,5 +213,4 @@ def member_of(cfg, index: int) -> tuple[dict[str, Any], Any]:
     if not 0 <= index < len(members):
         raise ValueError(f"member index must lie in [0, {len(members) - 1}]; got {index}")
     m = members[index]
-    values = {k: list(v) if isinstance(v, tuple) else v for k, v in m["values"].items()}
-    return {"values": values, "seed": m["seed"]}, member_config(sw, cfg, m)
+    return {"values": plain_values(m["values"]), "seed": m["seed"]}, member_config(sw, cfg, m)
