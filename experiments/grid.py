@@ -39,7 +39,8 @@ resumes an interrupted one from its newest checkpoint (`run.resume=true`), and r
 in this process through `secd_jax.experiment.run` (`--placement sequential`, the default). With
 `--placement shard` each cell trains data-parallel over every device (`train.devices=auto`); with
 `--placement per-device` independent cells run side by side, one worker process per local device that
-sees that device alone (`run_per_device`: a student starts when its teacher has finished).
+sees that device alone (`run_per_device`: a student starts when its teacher has finished); with
+`--cells-per-device N`, N workers share each GPU, each with 1/N of the memory JAX may take.
 `report` reads only the run directories: markdown
 and CSV tables (mean +- std across seeds, the pooled Wilson interval, NFE), a PNG of success per method
 and task with intervals, the learning curves, and `experiments/results/<name>.json` in the schema of
@@ -699,18 +700,31 @@ def local_devices() -> tuple[str, int]:
     return str(platform), int(count)
 
 
-def slot_env(platform: str, slot: int, base: Mapping[str, str] | None = None) -> dict[str, str]:
-    """The environment of the worker on device slot `slot`, which sees that one device alone.
+GPU_MEMORY_SHARE = 0.9  # of a card's memory, split between the cells that share it (cells_per_device)
 
-    cuda/gpu: CUDA_VISIBLE_DEVICES is the slot-th of the parent's visible cards (all cards when unset);
+
+def slot_env(platform: str, slot: int, base: Mapping[str, str] | None = None,
+             cells_per_device: int = 1) -> dict[str, str]:
+    """The environment of the worker on slot `slot`, which sees one device alone.
+
+    cuda/gpu: CUDA_VISIBLE_DEVICES is the (slot // cells_per_device)-th of the parent's visible cards
+    (all cards when unset). With cells_per_device = N > 1, N workers share each card, and each may take
+    GPU_MEMORY_SHARE / N of its memory (XLA_PYTHON_CLIENT_MEM_FRACTION, unless the parent set one):
+    JAX's default preallocation of 75% would leave the second worker out of memory.
     cpu: one host device (a forced --xla_force_host_platform_device_count is dropped), the workers share
     the cores. SECD_GRID_SLOT names the slot in the worker's log."""
     env = dict(os.environ if base is None else base)
+    if isinstance(cells_per_device, bool) or not isinstance(cells_per_device, int) or cells_per_device < 1:
+        raise ValueError(f"--cells-per-device must be an integer >= 1; got {cells_per_device!r}")
     if platform in ("gpu", "cuda"):
+        card = slot // cells_per_device
         visible = [v.strip() for v in env.get("CUDA_VISIBLE_DEVICES", "").split(",") if v.strip()]
-        if visible and slot >= len(visible):
-            raise ValueError(f"device slot {slot} is not among CUDA_VISIBLE_DEVICES={env['CUDA_VISIBLE_DEVICES']}")
-        env["CUDA_VISIBLE_DEVICES"] = visible[slot] if visible else str(slot)
+        if visible and card >= len(visible):
+            raise ValueError(f"device slot {slot} (card {card}) is not among "
+                             f"CUDA_VISIBLE_DEVICES={env['CUDA_VISIBLE_DEVICES']}")
+        env["CUDA_VISIBLE_DEVICES"] = visible[card] if visible else str(card)
+        if cells_per_device > 1 and "XLA_PYTHON_CLIENT_MEM_FRACTION" not in env:
+            env["XLA_PYTHON_CLIENT_MEM_FRACTION"] = f"{GPU_MEMORY_SHARE / cells_per_device:.3f}"
     elif platform == "cpu":
         flags = re.sub(r"--xla_force_host_platform_device_count=\d+", "", env.get("XLA_FLAGS", ""))
         env["XLA_FLAGS"] = " ".join(flags.split())
@@ -739,7 +753,7 @@ def _tail(path: pathlib.Path, lines: int = 20) -> str:
 
 def run_per_device(spec_path: str | pathlib.Path, *, only: Sequence[str] = (), max_cells: int | None = None,
                    workers: int | None = None, devices: tuple[str, int] | None = None, launch=None,
-                   poll_s: float = 2.0) -> tuple[list[str], dict[str, str]]:
+                   poll_s: float = 2.0, cells_per_device: int = 1) -> tuple[list[str], dict[str, str]]:
     """Run the grid's unfinished cells side by side, one worker process per local device, each seeing
     only its own device (`slot_env`); returns (ids that finished, {id: why} of those that failed).
 
@@ -749,19 +763,23 @@ def run_per_device(spec_path: str | pathlib.Path, *, only: Sequence[str] = (), m
     so an interrupted grid continues where it stopped with either placement. Logs:
     `<out_dir>/logs/<cell>.log`.
 
-    workers: parallel cells (default: the number of local devices; on the CPU any number, sharing the
-    cores); devices: (platform, count) instead of asking JAX (`local_devices`); launch(cell, env,
-    log_path) -> Popen-like with poll/terminate/wait (a test may replace the worker).
+    workers: parallel cells (default: local devices x cells_per_device; on the CPU any number, sharing
+    the cores); cells_per_device: GPU cells that share one card (slot_env splits its memory), for cells
+    too small to keep a card busy alone: one cell's compiling, host work and checkpoint writing leave
+    the card idle, and another cell's kernels fill it; devices: (platform, count) instead of asking JAX
+    (`local_devices`); launch(cell, env, log_path) -> Popen-like with poll/terminate/wait (a test may
+    replace the worker).
     """
     spec = load_spec(spec_path)
     _, order = _selection(spec, only, max_cells)
     platform, count = devices or local_devices()
-    slots = count if workers is None else workers
+    slot_env(platform, 0, {}, cells_per_device)  # refuses a platform it cannot split, a bad share, up front
+    slots = count * cells_per_device if workers is None else workers
     if isinstance(slots, bool) or not isinstance(slots, int) or slots < 1:
         raise ValueError(f"--workers must be an integer >= 1; got {slots!r}")
-    if platform != "cpu" and slots > count:
-        raise ValueError(f"--workers {slots} exceeds this machine's {count} {platform} device(s): one cell per device")
-    slot_env(platform, 0)  # refuses a platform it cannot split before anything starts
+    if platform != "cpu" and slots > count * cells_per_device:
+        raise ValueError(f"--workers {slots} exceeds this machine's {count} {platform} device(s) x "
+                         f"--cells-per-device {cells_per_device}")
     launch = launch or (lambda cell, env, log_path: _launch_worker(str(spec_path), cell, env, log_path))
     waiting: list[Cell] = []
     for cell in order:
@@ -807,7 +825,8 @@ def run_per_device(spec_path: str | pathlib.Path, *, only: Sequence[str] = (), m
                 free.remove(slot)
                 waiting.remove(cell)
                 log_path = log_dir / f"{cell.id}.log"
-                running[slot] = (cell, launch(cell, slot_env(platform, slot), log_path), time.monotonic(), log_path)
+                running[slot] = (cell, launch(cell, slot_env(platform, slot, cells_per_device=cells_per_device), log_path),
+                                 time.monotonic(), log_path)
                 _log(f"grid {spec.name}: {cell.id} started on slot {slot} ({platform}), log {log_path}")
             if waiting and not running:
                 raise RuntimeError(f"grid {spec.name}: cells {[c.id for c in waiting]} wait for teachers that never run")
@@ -1061,7 +1080,10 @@ def main(argv: list[str] | None = None) -> int:
                    help="sequential: one cell at a time here (default); per-device: one cell per local device, "
                         "side by side in worker processes; shard: each cell data-parallel over every device")
     r.add_argument("--workers", type=int, default=None,
-                   help="per-device: cells run side by side (default: the local devices; on the CPU any number)")
+                   help="per-device: cells run side by side (default: the local devices x --cells-per-device; "
+                        "on the CPU any number)")
+    r.add_argument("--cells-per-device", type=int, default=1,
+                   help="per-device on GPUs: cells that share one card, each with its share of its memory")
     s = sub.add_parser("status", help="each cell's state")
     s.add_argument("spec")
     t = sub.add_parser("report", help="tables, plots and experiments/results/<name>.json")
@@ -1073,11 +1095,12 @@ def main(argv: list[str] | None = None) -> int:
     spec = load_spec(a.spec)
     if a.cmd == "run":
         only = [c for item in a.only for c in item.split(",") if c]
-        if a.workers is not None and a.placement != "per-device":
-            raise ValueError("--workers goes with --placement per-device")
+        if (a.workers is not None or a.cells_per_device != 1) and a.placement != "per-device":
+            raise ValueError("--workers and --cells-per-device go with --placement per-device")
         failed: dict[str, str] = {}
         if a.placement == "per-device":
-            worked, failed = run_per_device(a.spec, only=only, max_cells=a.max_cells, workers=a.workers)
+            worked, failed = run_per_device(a.spec, only=only, max_cells=a.max_cells, workers=a.workers,
+                                            cells_per_device=a.cells_per_device)
         else:
             worked = run(spec, only=only, max_cells=a.max_cells, placement=a.placement)
         print("\n".join(status_lines(spec)))

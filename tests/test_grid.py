@@ -126,6 +126,21 @@ def test_a_worker_sees_only_its_own_device():
         grid.slot_env("tpu", 0, {})
 
 
+def test_workers_that_share_a_card_split_its_memory():
+    # slots 0-2 on card 4, slots 3-5 on card 6: three cells per card, each may take 0.3 of it
+    envs = [grid.slot_env("cuda", s, {"CUDA_VISIBLE_DEVICES": "4,6"}, cells_per_device=3) for s in range(6)]
+    assert [e["CUDA_VISIBLE_DEVICES"] for e in envs] == ["4", "4", "4", "6", "6", "6"]
+    assert {e["XLA_PYTHON_CLIENT_MEM_FRACTION"] for e in envs} == {"0.300"}
+    assert "XLA_PYTHON_CLIENT_MEM_FRACTION" not in grid.slot_env("cuda", 0, {})  # alone: JAX's default
+    # a fraction the user set is kept
+    assert grid.slot_env("cuda", 1, {"XLA_PYTHON_CLIENT_MEM_FRACTION": "0.2"},
+                         cells_per_device=2)["XLA_PYTHON_CLIENT_MEM_FRACTION"] == "0.2"
+    with pytest.raises(ValueError, match=r"card 2\) is not among"):
+        grid.slot_env("cuda", 4, {"CUDA_VISIBLE_DEVICES": "0,1"}, cells_per_device=2)
+    with pytest.raises(ValueError, match="--cells-per-device must be an integer >= 1"):
+        grid.slot_env("cuda", 0, {}, cells_per_device=0)
+
+
 _FAKE_WORKER = """
 import json, os, sys, time
 t0 = time.time(); time.sleep(float(sys.argv[2]))
@@ -178,6 +193,18 @@ def test_per_device_keeps_going_past_a_failed_cell_and_skips_its_students(tmp_pa
     assert f"{ids['dp-ddim16']} FAILED" in capsys.readouterr().out
     with pytest.raises(ValueError, match="exceeds this machine's 1 cuda device"):
         grid.run_per_device(path, devices=("cuda", 1), workers=2, launch=_fake_launcher(tmp_path))
+    with pytest.raises(ValueError, match="--cells-per-device must be an integer >= 1"):
+        grid.run_per_device(path, devices=("cuda", 1), cells_per_device=0, launch=_fake_launcher(tmp_path))
+
+
+def test_cells_per_device_runs_cells_side_by_side_on_one_card(tmp_path):
+    path = tmp_path / "g.json"
+    path.write_text(json.dumps(_spec(axes={"method": ["secd-A", "secd-D"]}, out_dir=str(tmp_path / "g"))))
+    finished, failed = grid.run_per_device(path, devices=("cuda", 1), cells_per_device=2,
+                                           launch=_fake_launcher(tmp_path), poll_s=0.05)
+    rec = list(_records(tmp_path).values())
+    assert failed == {} and len(finished) == 2 and {r["cuda"] for r in rec} == {"0"}
+    assert rec[0]["start"] < rec[1]["end"] and rec[1]["start"] < rec[0]["end"]  # at the same time
     with pytest.raises(ValueError, match="--workers must be an integer >= 1"):
         grid.run_per_device(path, devices=("cpu", 1), workers=0, launch=_fake_launcher(tmp_path))
 
