@@ -22,7 +22,7 @@ from envs import assets
 from secd_jax.rotations import matrix_to_rot6d, rot6d_to_matrix
 
 N_ROBOT_Q = 8  # 3 slides + 3 hinges + 2 fingers
-R0 = jnp.diag(jnp.array([1.0, -1.0, -1.0]))
+R0 = np.diag(np.array([1.0, -1.0, -1.0], np.float32))  # numpy: a jnp constant would start a JAX backend at import
 SETPOINT_OBS_KEY = "tcp_setpoint"  # the observation field holding the stored TCP set-point (both tasks)
 PITCH_ROLL_LIMIT = 1.2  # rad; keeps the ZYX extraction away from its singularity at |pitch| = pi/2
 

@@ -126,6 +126,28 @@ def test_a_worker_sees_only_its_own_device():
         grid.slot_env("tpu", 0, {})
 
 
+def test_the_per_device_parent_starts_no_jax_backend():
+    # The parent of the GPU workers must not start JAX: on a GPU that reserves 75% of the card before the
+    # first worker starts, and the workers run out of memory. A module-level jnp constant (envs.gripper's
+    # R0 was one) starts a backend at import; loading every committed spec and reading its cells' state
+    # is all the parent does before it launches the workers.
+    import subprocess
+    import sys
+
+    code = (
+        "import pathlib\n"
+        "from experiments import grid\n"
+        "for path in sorted(pathlib.Path('experiments/specs').iterdir()):\n"
+        "    spec = grid.load_spec(path)\n"
+        "    for cell in grid._selection(spec, [], None)[1]:\n"
+        "        grid.cell_state(spec, cell)\n"
+        "from jax._src import xla_bridge\n"
+        "print('backends', sorted(xla_bridge._backends))\n")
+    out = subprocess.run([sys.executable, "-c", code], cwd=grid._ROOT, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip().splitlines()[-1] == "backends []", out.stdout[-500:]
+
+
 def test_workers_that_share_a_card_split_its_memory():
     # slots 0-2 on card 4, slots 3-5 on card 6: three cells per card, each may take 0.3 of it
     envs = [grid.slot_env("cuda", s, {"CUDA_VISIBLE_DEVICES": "4,6"}, cells_per_device=3) for s in range(6)]
