@@ -209,6 +209,32 @@ def profile_calls(fn, n: int, trace_dir: str) -> dict:
 
 
 # ------------------------------------------------------------------------------------------- JAX child
+# Dense peak of the matrix units per second, for the MFU (model FLOPs utilisation) of a training step:
+# NVIDIA's data-sheet figures for the SXM cards (bf16 without sparsity; float32 runs its products on
+# the CUDA cores unless TF32 is allowed, which this project does not).
+PEAK_FLOPS = {"NVIDIA H100 80GB HBM3": {"bfloat16": 989.4e12, "float32": 66.9e12},
+              "NVIDIA H200": {"bfloat16": 989.4e12, "float32": 66.9e12}}
+
+
+def _flops(compiled) -> float | None:
+    """FLOPs of one call of a compiled program, from XLA's cost analysis (None where it gives none)."""
+    try:
+        cost = compiled.cost_analysis()
+        cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+        value = float(cost.get("flops", 0.0))
+        return value if value > 0 else None
+    except Exception:  # an analysis a backend does not offer must not cost the timings
+        return None
+
+
+def mfu(flops_per_step: float | None, ms: float, device_kind: str, dtype: str = "bfloat16") -> float | None:
+    """flops_per_step / (ms / 1e3) over the card's dense peak (PEAK_FLOPS); None off the table."""
+    peak = PEAK_FLOPS.get(device_kind, {}).get(dtype)
+    if not flops_per_step or not peak or ms <= 0:
+        return None
+    return flops_per_step / (ms / 1e3) / peak
+
+
 def _parse_variant(name: str) -> dict:
     parts = name.split("/")
     if len(parts) < 2 or parts[0] not in ("float32", "bfloat16") or parts[1] not in ("xla", "im2col"):
@@ -343,6 +369,7 @@ def jax_child(plan: dict, quick: bool, trace_root: str, widths: tuple[int, ...])
             compiled = step.lower(state, batch).compile()
             compile_s = time.perf_counter() - t0
             hlo = hlo_kernel_stats(compiled.as_text())
+            flops = _flops(compiled)
             del compiled
             state, m = step(state, batch)
             jax.block_until_ready(state)
@@ -357,8 +384,20 @@ def jax_child(plan: dict, quick: bool, trace_root: str, widths: tuple[int, ...])
             ms = _median_ms(run, n_tr, warmup=5 if per_call == 1 and not quick else 1) / per_call
             ms2 = _median_ms(run, n_tr, warmup=0) / per_call
             best = min(ms, ms2)
-            r = {"ms": best, "ms_runs": [ms, ms2], "samples_per_s": nb * K / (best / 1e3), "compile_s": compile_s,
-                 "steps_per_call": per_call, "loss_finite": bool(jnp.isfinite(m["loss"])), "hlo": hlo}
+            pipelined = None
+            if per_call == 1:
+                # SCAN_STEPS calls queued back to back, one wait: the protocol of torch's loop of as many
+                # steps (the issue's "equal-length loop with one wait"); the host may run ahead of the GPU
+                def queued():
+                    for _ in range(SCAN_STEPS):
+                        holder[0], _ = step(holder[0], batch)
+                    jax.block_until_ready(holder[0].step)
+
+                pipelined = _median_ms(queued, 1 if quick else 5, warmup=1) / SCAN_STEPS
+            r = {"ms": best, "pipelined_ms_per_step": pipelined, "ms_runs": [ms, ms2], "samples_per_s": nb * K / (best / 1e3), "compile_s": compile_s,
+                 "steps_per_call": per_call, "loss_finite": bool(jnp.isfinite(m["loss"])), "hlo": hlo,
+                 "flops_per_step": flops / per_call if flops else None}
+            r["mfu"] = mfu(r["flops_per_step"], best, out["device_kind"], v["dtype"])
             if f"train:{name}" in profiles:
                 try:
                     r["profile"] = profile_calls(run, 5, os.path.join(trace_root, "t_" + name.replace("/", "_")))
@@ -535,6 +574,56 @@ def ratios_from(result: dict) -> dict:
     return out
 
 
+def summary_rows(result: dict, source: str) -> list[dict]:
+    """This benchmark's rows of benchmarks/results/summary.json (issue #15's names), from one run:
+    sample_b1_ms, the best waited batch-1 sample; train_bf16_speedup_per_call, torch's loop of
+    SCAN_STEPS bf16-autocast steps with one wait over the best bf16 JAX step called once per step,
+    SCAN_STEPS calls with one wait (a run from before that timing: both sides waited every step);
+    train_bf16_speedup_scanned, torch's loop of SCAN_STEPS bf16 steps with one wait over the best
+    trainer-scanned bf16 JAX step (also SCAN_STEPS steps, one wait). bf16params (a speed probe with
+    other numerics) is left out. A figure the run lacks gives no row."""
+    t = result.get("torch", {})
+    commit = result.get("commit") or "unknown"
+    rows = []
+    samples, per_call, scanned = [], [], []
+    for fs, res in result.get("jax", {}).items():
+        kind = res.get("device_kind")
+        for name, r in res.get("sample_batch1", {}).items():
+            if "median_ms" in r:
+                samples.append((r["median_ms"], f"{fs}:{name}", kind))
+        for name, r in res.get("train_step", {}).items():
+            parts = name.split("/")
+            if "ms" not in r or parts[0] != "bfloat16" or "bf16params" in parts:
+                continue
+            if "scan" in parts:
+                scanned.append((r["ms"], f"{fs}:{name}", kind))
+            else:
+                per_call.append((r["ms"], f"{fs}:{name}", kind, r.get("pipelined_ms_per_step")))
+    if samples:
+        ms, variant, kind = min(samples)
+        rows.append({"name": "sample_b1_ms", "value": ms, "device": kind, "commit": commit, "source": source,
+                     "unit": f"ms (batch-1 sample of the full network, 1 NFE, each call waited for; {variant})"})
+    loop_ref = t.get(f"train_step_800_eager_bf16_autocast_ms_loop{SCAN_STEPS}")
+    queued = [(q, v, k) for _, v, k, q in per_call if q]
+    if queued and loop_ref:  # both sides: SCAN_STEPS steps, each its own call, one wait at the end
+        ms, variant, kind = min(queued)
+        rows.append({"name": "train_bf16_speedup_per_call", "value": loop_ref / ms, "device": kind, "commit": commit,
+                     "source": source, "unit": f"x (torch loop of {SCAN_STEPS} bf16-autocast steps, one wait / "
+                                               f"{SCAN_STEPS} JAX bf16 steps each its own call, one wait, same run; {variant})"})
+    elif per_call and t.get("train_step_800_eager_bf16_autocast_ms"):  # a run from before the queued timing
+        ms, variant, kind, _ = min(per_call)
+        rows.append({"name": "train_bf16_speedup_per_call", "value": t["train_step_800_eager_bf16_autocast_ms"] / ms,
+                     "device": kind, "commit": commit, "source": source,
+                     "unit": f"x (torch bf16-autocast step / JAX bf16 step, both waited for every step, same run; {variant})"})
+    ref = loop_ref
+    if scanned and ref:
+        ms, variant, kind = min(scanned)
+        rows.append({"name": "train_bf16_speedup_scanned", "value": ref / ms, "device": kind, "commit": commit,
+                     "source": source, "unit": f"x (torch loop of {SCAN_STEPS} bf16-autocast steps, one wait / JAX "
+                                               f"trainer scan of {SCAN_STEPS} steps, one wait, same run; {variant})"})
+    return rows
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--quick", action="store_true", help="tiny plan, fewer repeats (smoke test)")
@@ -545,6 +634,8 @@ def main(argv=None):
     p.add_argument("--previous", default=None, help="JSON file whose content is kept under 'previous_session'")
     p.add_argument("--widths", default=None,
                    help=f"U-Net down_dims (default {FULL_WIDTHS}; with --quick {QUICK_WIDTHS} for JAX and PyTorch)")
+    p.add_argument("--summary-from", default=None, metavar="RESULTS.json",
+                   help="run nothing: write this results file's rows into benchmarks/results/summary.json")
     p.add_argument("--child", choices=("jax", "torch"), default=None, help=argparse.SUPPRESS)
     p.add_argument("--child-plan", default=None, help=argparse.SUPPRESS)
     p.add_argument("--child-out", default=None, help=argparse.SUPPRESS)
@@ -552,6 +643,17 @@ def main(argv=None):
     if a.widths is None:
         a.widths = QUICK_WIDTHS if a.quick else FULL_WIDTHS
     widths = tuple(int(w) for w in a.widths.split(","))
+
+    if a.summary_from:
+        from benchmarks import summary
+
+        path = pathlib.Path(a.summary_from)
+        rows = summary_rows(json.loads(path.read_text()), summary.source_of(path))
+        if not rows:
+            raise SystemExit(f"{path}: no sample or bf16 training figures to summarise")
+        summary.update(rows)
+        print(summary.table(rows))
+        return
 
     if a.child:
         try:
@@ -572,8 +674,10 @@ def main(argv=None):
     plan = json.loads(a.plan) if a.plan else (QUICK_PLAN if a.quick else DEFAULT_PLAN)
     sets = a.flag_sets.split(",") if a.flag_sets else list(plan)
     quick = ["--quick"] if a.quick else []
+    from experiments.results import git_commit
+
     result = {"benchmark": "SECD policy vs PyTorch DP U-Net (benchmarks/bench_policy.py)", "flag_sets": {},
-              "plan": plan}
+              "plan": plan, "commit": git_commit(ROOT)}
     prev = None
     if a.previous and pathlib.Path(a.previous).exists():
         prev = json.loads(pathlib.Path(a.previous).read_text())
@@ -625,6 +729,10 @@ def main(argv=None):
         plat = jax.devices()[0].platform
         path = ROOT / "benchmarks" / "results" / f"policy_{plat}.json"
         path.write_text(text + "\n")
+        if plat == "gpu":
+            from benchmarks import summary
+
+            summary.update(summary_rows(result, summary.source_of(path)))
 
 
 if __name__ == "__main__":

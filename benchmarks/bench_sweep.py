@@ -4,8 +4,9 @@ items 3 and 4), and what N seeds in one program cost against one seed.
     python -m benchmarks.bench_sweep                      # GPU: paper-size SECD-D, 8 lambda_clock values x 4 seeds
     python -m benchmarks.bench_sweep --quick --out F.json  # CPU smoke test: tiny network, 2 x 2
 
-Cases, each compiled first, then timed in alternating rounds (a noisy machine slows all alike; each
-case's figure is its median round):
+Cases, each compiled first, then timed in alternating rounds within its phase (a noisy machine slows
+all alike; each case's figure is its median round). Phases (the swept/sequential pair, then the seeds
+cases of each implementation) run one after another and free their states in between:
   swept       ONE program: `--values` lambda_clock values x `--seeds` seeds = M members vmapped together
               (`secd_jax.sweep`), one iteration of `--steps-per-iter` steps per round.
   sequential  the same M members one after another: one 1-member program (compiled once, its
@@ -91,7 +92,7 @@ def main(argv=None) -> int:
     cases: dict[str, dict] = {}
     failed: dict[str, str] = {}
 
-    def add(name, members, it, make_state, args_of_round):
+    def add(phase, name, members, it, make_state, args_of_round):
         t0 = time.perf_counter()
         try:
             state = make_state()
@@ -102,31 +103,51 @@ def main(argv=None) -> int:
             failed[name] = f"{type(err).__name__}: {str(err)[:400]}"
             print(f"{name}: failed: {failed[name]}", file=sys.stderr, flush=True)
             return
-        cases[name] = {"members": members, "it": it, "state": state, "args": args_of_round,
+        phase[name] = {"members": members, "it": it, "state": state, "args": args_of_round,
                        "compile_plus_first_s": time.perf_counter() - t0, "rounds_s": []}
-        print(f"{name}: compiled + first round {cases[name]['compile_plus_first_s']:.1f} s", file=sys.stderr, flush=True)
+        print(f"{name}: compiled + first round {phase[name]['compile_plus_first_s']:.1f} s", file=sys.stderr, flush=True)
+
+    def time_phase(phase):
+        """Alternating timed rounds of one phase's cases; then their states are freed, so that the
+        next phase has the device's memory (32 paper-size members hold ~34 GB of parameters, moments
+        and EMA, and their step needs ~40 GB more: with every case alive at once it ran out on an H100)."""
+        for r in range(a.rounds):
+            for name, c in list(phase.items()):
+                t0 = time.perf_counter()
+                try:
+                    for args in c["args"]:
+                        c["state"], _ = c["it"](c["state"], ds, *args)
+                    jax.block_until_ready(c["state"].step)
+                except Exception as err:
+                    failed[name] = f"{type(err).__name__} in round {r + 1}: {str(err)[:400]}"
+                    print(f"{name}: failed: {failed[name]}", file=sys.stderr, flush=True)
+                    del phase[name]
+                    continue
+                c["rounds_s"].append(time.perf_counter() - t0)
+            print(f"round {r + 1}/{a.rounds}: " + ", ".join(f"{n} {c['rounds_s'][-1]:.3f} s" for n, c in phase.items()),
+                  file=sys.stderr, flush=True)
+        for name, c in phase.items():
+            c.pop("state")
+            cases[name] = c
+        phase.clear()
+        jax.clear_caches()
 
     if not a.only_seeds:
+        pair: dict[str, dict] = {}
         swept_it = train.make_seeded_iteration(pol, cfg, sampler, swept=True)
-        add("swept", m_all, swept_it, lambda: train.init_states(pol, cfg, key, seed_index), [(hp,)])
+        add(pair, "swept", m_all, swept_it, lambda: train.init_states(pol, cfg, key, seed_index), [(hp,)])
         one_it = train.make_seeded_iteration(pol, cfg, sampler, swept=True)
         one_hp = [({n: v[m:m + 1] for n, v in hp.items()},) for m in range(m_all)]
-        add("sequential", m_all, one_it, lambda: train.init_states(pol, cfg, key, seed_index[:1]), one_hp)
+        add(pair, "sequential", m_all, one_it, lambda: train.init_states(pol, cfg, key, seed_index[:1]), one_hp)
+        time_phase(pair)
     for impl in seed_impls:
         ipol, icfg, _, isampler = training_setup(dataclasses.replace(net, conv_impl=impl), batch=a.batch,
                                                  steps_per_iter=a.steps_per_iter)
+        seeds_phase: dict[str, dict] = {}
         for n in [int(c) for c in a.seed_counts.split(",") if c]:
-            add(f"seeds_{n}/{impl}", n, train.make_seeded_iteration(ipol, icfg, isampler),
+            add(seeds_phase, f"seeds_{n}/{impl}", n, train.make_seeded_iteration(ipol, icfg, isampler),
                 lambda n=n, ipol=ipol, icfg=icfg: train.init_states(ipol, icfg, key, np.arange(n)), [()])
-    for r in range(a.rounds):
-        for name, c in cases.items():
-            t0 = time.perf_counter()
-            for args in c["args"]:
-                c["state"], _ = c["it"](c["state"], ds, *args)
-            jax.block_until_ready(c["state"].step)
-            c["rounds_s"].append(time.perf_counter() - t0)
-        print(f"round {r + 1}/{a.rounds}: " + ", ".join(f"{n} {c['rounds_s'][-1]:.3f} s" for n, c in cases.items()),
-              file=sys.stderr, flush=True)
+        time_phase(seeds_phase)
 
     spi = a.steps_per_iter
     out = {"benchmark": "a hyperparameter sweep as one program (secd_jax.sweep) against its runs one after another",

@@ -67,3 +67,61 @@ def test_cli_check(tmp_path, capsys):
     path.write_text("{\"metrics\": 3}")
     assert summary.main(["--path", str(path), "--check"]) == 1
     assert "metrics" in capsys.readouterr().err
+
+
+# ------------------------------------------------------------ bench_policy's rows (issue #15's names)
+
+
+def _policy_result():
+    """A bench_policy result of two flag sets, in the keys the benchmark writes."""
+    kind = "NVIDIA H100 80GB HBM3"
+    return {
+        "commit": "abc1234",
+        "torch": {"train_step_800_eager_bf16_autocast_ms": 36.0, "train_step_800_eager_bf16_autocast_ms_loop20": 32.0},
+        "jax": {
+            "default": {"device_kind": kind,
+                        "sample_batch1": {"bfloat16/im2col": {"median_ms": 0.80}, "float32/xla": {"error": "x"}},
+                        "train_step": {"bfloat16/im2col": {"ms": 10.0}, "bfloat16/im2col/bf16params": {"ms": 5.0},
+                                       "float32/im2col": {"ms": 7.0}}},
+            "cmdbuf_min1": {"device_kind": kind,
+                            "sample_batch1": {"bfloat16/im2col/flat": {"median_ms": 0.73}},
+                            "train_step": {"bfloat16/im2col/flat": {"ms": 9.0, "pipelined_ms_per_step": 8.8},
+                                           "bfloat16/im2col": {"ms": 9.5, "pipelined_ms_per_step": 9.2},
+                                           "bfloat16/im2col/scan": {"ms": 8.0},
+                                           "bfloat16/im2col/scan/flat": {"ms": 8.5}}},
+        },
+    }
+
+
+def test_bench_policy_summary_rows_pick_the_best_variant_against_its_own_torch_reference():
+    from benchmarks import bench_policy
+
+    rows = {r["name"]: r for r in bench_policy.summary_rows(_policy_result(), "benchmarks/results/p.json")}
+    assert set(rows) == {"sample_b1_ms", "train_bf16_speedup_per_call", "train_bf16_speedup_scanned"}
+    assert rows["sample_b1_ms"]["value"] == 0.73 and "cmdbuf_min1:bfloat16/im2col/flat" in rows["sample_b1_ms"]["unit"]
+    # per call: torch's 20-step loop with one wait over the best of 20 queued JAX calls with one wait
+    # (bf16params and float32 left out)
+    assert rows["train_bf16_speedup_per_call"]["value"] == pytest.approx(32.0 / 8.8)
+    # scanned: torch's 20-step loop with one wait over the best scanned step
+    assert rows["train_bf16_speedup_scanned"]["value"] == pytest.approx(32.0 / 8.0)
+    for r in rows.values():
+        summary.check_row(r)
+        assert (r["device"], r["commit"], r["source"]) == ("NVIDIA H100 80GB HBM3", "abc1234", "benchmarks/results/p.json")
+    # a run from before the queued timing: per call against torch's per-step-waited step
+    res = _policy_result()
+    for r in res["jax"]["cmdbuf_min1"]["train_step"].values():
+        r.pop("pipelined_ms_per_step", None)
+    old = {r["name"]: r for r in bench_policy.summary_rows(res, "s")}
+    assert old["train_bf16_speedup_per_call"]["value"] == pytest.approx(36.0 / 9.0)
+    assert "both waited for every step" in old["train_bf16_speedup_per_call"]["unit"]
+    # a run without the torch loop gives no scanned row
+    del res["torch"]["train_step_800_eager_bf16_autocast_ms_loop20"]
+    assert "train_bf16_speedup_scanned" not in {r["name"] for r in bench_policy.summary_rows(res, "s")}
+
+
+def test_bench_policy_mfu():
+    from benchmarks import bench_policy
+
+    # 1.6 TFLOP in 8 ms on an H100 = 200 TFLOP/s of its 989.4 dense bf16
+    assert bench_policy.mfu(1.6e12, 8.0, "NVIDIA H100 80GB HBM3") == pytest.approx(200e12 / 989.4e12)
+    assert bench_policy.mfu(1.6e12, 8.0, "cpu") is None and bench_policy.mfu(None, 8.0, "NVIDIA H200") is None
