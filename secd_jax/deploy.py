@@ -25,6 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from secd_jax import flat
 from secd_jax._validate import check_finite, check_int
 from secd_jax.evaluate import policy_planner  # the evaluator's planner: one home for obs -> chunk
 from secd_jax.policies.base import Policy
@@ -60,7 +61,20 @@ class ChunkedController:
         self.num_policy_calls = 0
 
         planner = policy_planner(policy, obs_norm, action_norm)
-        self._plan = jax.jit(lambda params, history, key: planner(params, history, None, key))
+        # The batch-1 fast path (benchmarks/results/policy_flat_gpu_h100.json): the weights travel as one
+        # buffer per dtype, unflattened inside the program. Each call then passes a few arguments
+        # instead of every parameter leaf: on an H100 the host's share of a call fell from 0.22 to
+        # 0.085 ms, and queued calls went from 0.61 to 0.35 ms. The key is split inside the same program,
+        # so a chunk costs one dispatch, not two.
+        self._layout = flat.layout_of(params)
+        self._flat_params = self._layout.flatten(params)
+
+        def plan(flat_params, history, key):
+            key, sub = jax.random.split(key)
+            chunk, phi = planner(self._layout.unflatten(flat_params), history, None, sub)
+            return chunk, phi, key
+
+        self._plan = jax.jit(plan)
 
     def reset(self) -> None:
         """Start an episode: history and action queue are emptied (the next obs is repeated)."""
@@ -83,8 +97,7 @@ class ChunkedController:
         else:
             self._history.append(obs)
         if not self._queue:
-            self._key, sub = jax.random.split(self._key)
-            chunk, phi = self._plan(self.params, jnp.asarray(np.stack(self._history)), sub)
+            chunk, phi, self._key = self._plan(self._flat_params, jnp.asarray(np.stack(self._history)), self._key)
             self.last_chunk = np.asarray(chunk)
             self.last_clock = None if phi is None else np.asarray(phi)  # families without a clock: None
             self.num_policy_calls += 1

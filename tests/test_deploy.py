@@ -51,3 +51,30 @@ def test_bad_observations(controller):
 def test_bad_execution_window():
     with pytest.raises(ValueError, match="start_index \\+ n_execute"):
         deploy.ChunkedController(POLICY, {}, None, None, jax.random.PRNGKey(0), n_execute=16)
+
+
+def test_the_fast_path_plans_what_the_evaluator_plans():
+    """The controller passes its weights as flat buffers and splits its key inside the program; the
+    chunk is the evaluator's planner's on the parameter tree with the same key."""
+    from secd_jax.evaluate import policy_planner
+
+    params = jax.jit(POLICY.init)(jax.random.PRNGKey(0))
+    params["heads"] = jax.tree.map(lambda x: x + 0.1, params["heads"])
+    obs_norm = normalizer.fit(np.array([[-2.0, -2.0, -2.0], [2.0, 2.0, 2.0]], np.float32))
+    act_norm = normalizer.fit(np.array([[0.0, -1.0], [10.0, 1.0]], np.float32))
+    key = jax.random.PRNGKey(7)
+    ctrl = deploy.ChunkedController(POLICY, params, obs_norm, act_norm, key)
+    obs = np.array([0.3, -0.2, 0.5], np.float32)
+    ctrl.act(obs)
+    planner = policy_planner(POLICY, obs_norm, act_norm)
+    k1, sub = jax.random.split(key)
+    chunk, phi = planner(params, np.stack([obs, obs]), None, sub)
+    np.testing.assert_allclose(ctrl.last_chunk, np.asarray(chunk), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(ctrl.last_clock, np.asarray(phi), rtol=1e-5, atol=1e-6)
+    assert len(jax.tree.leaves(ctrl._flat_params)) < 4 < len(jax.tree.leaves(params))  # a few buffers
+    # the next chunk uses the next key of the same chain
+    for _ in range(8):
+        ctrl.act(obs)
+    _, sub2 = jax.random.split(k1)
+    chunk2, _ = planner(params, np.stack([obs, obs]), None, sub2)
+    np.testing.assert_allclose(ctrl.last_chunk, np.asarray(chunk2), rtol=1e-5, atol=1e-6)
