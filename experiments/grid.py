@@ -870,6 +870,12 @@ def _mean_std(vals: Sequence[float]) -> tuple[float, float]:
     return float(vals.mean()), float(vals.std(ddof=1)) if len(vals) > 1 else 0.0
 
 
+def _value_text(v: Any) -> str:
+    """A swept value in a row label: a number as written, a tuple value (SECD's temperatures) in
+    parentheses, so that fields stay apart ('temperatures=(0.02, 0.05); lambda_clock=0.1')."""
+    return "(" + ", ".join(str(x) for x in v) + ")" if isinstance(v, (list, tuple)) else str(v)
+
+
 def report_cells(spec: GridSpec) -> list[dict[str, Any]]:
     """Results-schema cells (experiments.results) of every finished reported cell: its training
     evaluations (condition 'train') and one cell per evaluated condition, each with a 'grid' entry
@@ -889,7 +895,8 @@ def report_cells(spec: GridSpec) -> list[dict[str, Any]]:
         # a swept cell (train.sweep among its overrides) reports one row per value combination
         groups = results_lib.sweep_groups(json.loads((run_dir / "config.json").read_text()))
         for (values, members), base in zip(groups, results_lib.cells_from_run(run_dir, task=task, method=cell.method)):
-            label = cell.id + ("" if not values else "[" + ",".join(f"{k.split('.', 1)[1]}={v}" for k, v in values.items()) + "]")
+            label = cell.id + ("" if not values else "[" + "; ".join(
+                f"{k.split('.', 1)[1]}={_value_text(v)}" for k, v in values.items()) + "]")
             episodes = base["episodes"]
             best = [p["best"] for p in base["per_seed"]]
             rate, ci = stats.pooled_interval([round(b * episodes) for b in best], [episodes] * len(best))

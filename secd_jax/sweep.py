@@ -55,7 +55,11 @@ class Sweep:
             seen.add(name)
             if isinstance(values, (str, bytes)) or not isinstance(values, Sequence) or len(values) == 0:
                 raise ValueError(f"sweep axis {name!r} needs a non-empty list of values; got {values!r}")
-            axes.append((name, tuple(tuple(v) if isinstance(v, (list, tuple)) else v for v in values)))
+            values = tuple(tuple(v) if isinstance(v, (list, tuple)) else v for v in values)
+            repeated = sorted({repr(v) for v in values if values.count(v) > 1})
+            if repeated:  # the same member trained twice, and two value rows of one label in every report
+                raise ValueError(f"sweep axis {name!r} repeats value(s) {', '.join(repeated)}")
+            axes.append((name, values))
         if not axes:
             raise ValueError("a sweep needs at least one axis")
         object.__setattr__(self, "axes", tuple(axes))

@@ -126,6 +126,12 @@ def test_a_worker_sees_only_its_own_device():
         grid.slot_env("tpu", 0, {})
 
 
+def test_a_swept_value_label_keeps_fields_apart():
+    assert grid._value_text(0.1) == "0.1"
+    assert grid._value_text((0.02, 0.05, 0.2)) == "(0.02, 0.05, 0.2)"
+    assert grid._value_text([0.02, 0.05]) == "(0.02, 0.05)"  # as read back from JSON
+
+
 def test_the_per_device_parent_starts_no_jax_backend():
     # The parent of the GPU workers must not start JAX: on a GPU that reserves 75% of the card before the
     # first worker starts, and the workers run out of memory. A module-level jnp constant (envs.gripper's

@@ -122,6 +122,14 @@ def test_a_name_given_twice_is_refused_in_any_form():
     assert train.TrainConfig(sweep={"policy.eta": [0.1, 0.2]}).sweep == (("policy.eta", (0.1, 0.2)),)
 
 
+def test_a_value_given_twice_in_an_axis_is_refused():
+    with pytest.raises(ValueError, match=r"'policy.eta' repeats value\(s\) 0.1"):
+        sweep.Sweep.parse({"policy.eta": [0.1, 0.2, 0.1]})
+    with pytest.raises(ValueError, match="repeats value"):  # tuple values compare whole
+        sweep.Sweep.parse({"policy.temperatures": [[0.02, 0.05, 0.2], (0.02, 0.05, 0.2)]})
+    sweep.Sweep.parse({"policy.temperatures": [(0.02, 0.05, 0.2), (0.05, 0.02, 0.2)]})  # an order is a value
+
+
 def test_families_without_traced_fields_refuse_policy_axes_and_take_lr_scale():
     from secd_jax.policies import registry
 
