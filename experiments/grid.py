@@ -20,7 +20,9 @@ A spec is a JSON file, or a Python file whose module-level `GRID` is the same di
      "notes": "free text: why the cells are sized as they are"}
 
 Cells are the product of the axes; a cell's id joins its labels in axis order ("narrow__secd-D__0.001")
-and names its run directory `<out_dir>/<id>`. The `method` axis takes the results schema's names
+and names its run directory `<out_dir>/<id>`. An axis label's overrides may choose the cell's preset
+(`"task": {"cup_place": ["preset=cup_place"], ...}`: each task its own recipe, and
+PRESET_METHOD_RECIPES for each method on it); the spec's `preset` is the default. The `method` axis takes the results schema's names
 (METHODS), each with its own overrides; a cell's `task` is its `task` axis label, else `task.name`.
 Distilled methods get a teacher cell (cp <- edm, onedp <- dp): the cell of the same coordinates whose
 method is of the teacher's family, or an implicit one (`dp-ddim16`, `edm`) run only as a teacher; the
@@ -224,6 +226,7 @@ class Cell:
     run_dir: str
     teacher: str | None = None
     teacher_only: bool = False
+    preset: str = ""  # the cell's own preset (an axis label's `preset=NAME`); empty: the spec's
 
 
 @dataclasses.dataclass(frozen=True)
@@ -245,6 +248,9 @@ class GridSpec:
 
         _check_label("grid name", self.name)
         object.__setattr__(self, "base", _check_overrides("base", self.base))
+        if _preset_of(self.base):
+            raise ValueError("base: 'preset=' belongs in the spec's 'preset' (or an axis label's overrides, for a "
+                             "preset per cell)")
         if isinstance(self.seeds, bool) or not isinstance(self.seeds, int) or self.seeds < 1:
             raise ValueError(f"seeds must be an integer >= 1; got {self.seeds!r}")
         names = [a.name for a in self.axes]
@@ -345,7 +351,15 @@ class GridSpec:
     def _cell(self, combo: list[tuple[Axis, int]], method: str | None = None, teacher_only: bool = False) -> Cell:
         from secd_jax import config as config_lib
 
-        preset_family = config_lib.preset(self.preset).policy_name
+        # an axis label may choose the cell's preset (`preset=NAME`, e.g. each task its own recipe); the
+        # family switch of a method is left out when that preset already is the method's family
+        presets = {axis.name: _preset_of(axis.overrides[i]) for axis, i in combo
+                   if not (axis.name == "method" and method is not None) and _preset_of(axis.overrides[i])}
+        if len(set(presets.values())) > 1:
+            raise ValueError(f"grid {self.name!r}: axes {sorted(presets)} choose different presets "
+                             f"{sorted(set(presets.values()))} for one cell")
+        cell_preset = next(iter(presets.values()), "")
+        preset_family = config_lib.preset(cell_preset or self.preset).policy_name
 
         def method_overrides(name):
             ov = METHODS.get(name) or TEACHER_METHODS[name]
@@ -359,7 +373,7 @@ class GridSpec:
             if axis.name == "method" and method is not None:
                 label, extra = method, ()
             else:
-                extra = axis.overrides[i]
+                extra = tuple(o for o in axis.overrides[i] if not _preset_of((o,)))
             coords.append((axis.name, label))
             if axis.name == "method":
                 overrides.extend(method_overrides(label))
@@ -369,11 +383,20 @@ class GridSpec:
         run_dir = str(pathlib.Path(self.out_dir) / cid)
         overrides += [f"train.seeds={self.seeds}", f"run.out_dir={run_dir}", "run.resume=true"]
         return Cell(cid, labels.get("task", ""), labels.get("method", ""), tuple(coords), tuple(overrides), run_dir,
-                    teacher_only=teacher_only)
+                    teacher_only=teacher_only, preset=cell_preset)
 
     @property
     def results_path(self) -> pathlib.Path:
         return pathlib.Path("experiments") / "results" / f"{self.name}.json"
+
+
+def _preset_of(overrides: Sequence[str]) -> str:
+    """The preset an axis label's overrides choose (`preset=NAME`), else ''."""
+    for item in overrides:
+        key, _, value = item.partition("=")
+        if key.strip().lstrip("-") == "preset":
+            return value.strip()
+    return ""
 
 
 def _without(coords, name):
@@ -385,7 +408,7 @@ def cell_config(spec: GridSpec, cell: Cell):
     from secd_jax import config as config_lib
 
     try:
-        cfg = config_lib.from_preset(spec.preset, cell.overrides)
+        cfg = config_lib.from_preset(cell.preset or spec.preset, cell.overrides)
     except (ValueError, TypeError) as exc:
         raise ValueError(f"grid {spec.name!r} cell {cell.id!r}: {exc}") from None
     if _family(cell.method) != cfg.policy_name:
@@ -668,6 +691,7 @@ def run(spec: GridSpec, *, only: Sequence[str] = (), max_cells: int | None = Non
             _ensure_shared_demos(spec, cfg)
             runner(cfg)
             record = {"grid": spec.name, "cell": cell.id, "task": cell.task, "method": cell.method,
+                      "preset": cell.preset or spec.preset,
                       "coords": dict(cell.coords), "overrides": list(cell.overrides), "teacher": cell.teacher,
                       "teacher_only": cell.teacher_only, "commit": git_commit(), **_device()}
             _io.atomic_write_text(pathlib.Path(cell.run_dir) / "grid.json", json.dumps(record, indent=1) + "\n")
@@ -857,7 +881,8 @@ def status_lines(spec: GridSpec) -> list[str]:
         conds = ", ".join(f"{k} {'done' if v else 'pending'}" for k, v in st["conditions"].items())
         lines.append(f"  {cell.id:<40} {st['state']:<10} step {st['step']}/{st['steps']}"
                      + (f"  teacher {cell.teacher}" if cell.teacher else "")
-                     + ("  (teacher only)" if cell.teacher_only else "") + (f"  eval: {conds}" if conds else ""))
+                     + ("  (teacher only)" if cell.teacher_only else "") + (f"  preset {cell.preset}" if cell.preset else "")
+                     + (f"  eval: {conds}" if conds else ""))
     lines.append("  " + ", ".join(f"{v} {k}" for k, v in sorted(counts.items())))
     return lines
 

@@ -110,6 +110,41 @@ def test_specs_load_from_json_and_python_files(tmp_path):
         grid.load_spec(tmp_path / "missing.json")
 
 
+def test_an_axis_label_chooses_each_cells_preset():
+    from secd_jax import config as config_lib
+
+    spec = grid.GridSpec.from_dict({
+        "name": "per_task", "preset": "conveyor_cup", "seeds": 1, "out_dir": "/tmp/unused",
+        "base": ["policy.network.down_dims=[8,16]"],
+        "axes": {"task": {"cup_place": ["preset=cup_place"], "conveyor_cup": []}, "method": ["secd-D", "dp-ddim16", "cp"]}})
+    cells = {c.id: c for c in spec.cells()}
+    cfgs = {cid: grid.cell_config(spec, c) for cid, c in cells.items()}
+    want = {"cup_place": config_lib.from_preset("cup_place"), "conveyor_cup": config_lib.from_preset("conveyor_cup")}
+    for cid, cfg in cfgs.items():
+        task = cells[cid].task
+        assert cfg.task.name == task and cfg.task.num_demos == want[task].task.num_demos, cid
+        assert not any(o.startswith("preset=") for o in cells[cid].overrides)  # chosen, not passed on as a key
+    assert cells["cup_place__secd-D"].preset == "cup_place" and cells["conveyor_cup__secd-D"].preset == ""
+    # the cup_place preset's own SECD recipe, and its DP recipe (PRESET_METHOD_RECIPES)
+    assert cfgs["cup_place__secd-D"].policy.lambda_clock == want["cup_place"].policy.lambda_clock
+    assert cfgs["cup_place__dp-ddim16"].train.steps == config_lib.from_preset("cup_place", ["policy_name=dp"]).train.steps
+    assert cfgs["cup_place__dp-ddim16"].train.steps != cfgs["conveyor_cup__dp-ddim16"].train.steps
+    # the implicit edm teacher of cp is built on its task's preset too
+    teacher = cells[cells["cup_place__cp"].teacher]
+    assert teacher.teacher_only and teacher.preset == "cup_place"
+    assert cfgs[teacher.id].task.num_demos == want["cup_place"].task.num_demos
+
+
+def test_a_cell_with_two_presets_and_a_preset_in_base_are_refused():
+    with pytest.raises(ValueError, match="choose different presets"):
+        grid.GridSpec.from_dict(_spec(axes={"task": {"a": ["preset=cup_place"]}, "demo": {"b": ["preset=conveyor_cup"]},
+                                            "method": ["secd-D"]}))
+    with pytest.raises(ValueError, match="belongs in the spec's 'preset'"):
+        grid.GridSpec.from_dict(_spec(base=list(BASE) + ["preset=cup_place"]))
+    with pytest.raises(ValueError, match="unknown preset"):
+        grid.GridSpec.from_dict(_spec(axes={"task": {"a": ["preset=nope"]}, "method": ["secd-D"]}))
+
+
 # ------------------------------------------------------------------ cells side by side (placement)
 
 
