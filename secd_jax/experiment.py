@@ -9,7 +9,8 @@
     run_dir/ckpt_*.npz/.json   checkpoints (see secd_jax.checkpoint); best.npz; last.json
     run_dir/results.json       per-seed best / final-five mean, across-seed mean and std, last eval
     run_dir/videos/*.mp4/.png  rollouts of the final EMA policy; run_dir/clock.png the predicted clock
-                               (secd_jax.media)
+                               (secd_jax.media); a sweep: run_dir/value_<i>/ (videos/, clock.png) per value,
+                               of its first seed
 The trainer's callback is composed from secd_jax.progress (metrics log, divergence guard, evaluator,
 checkpointer).
 """
@@ -466,7 +467,7 @@ def check_before_writing(cfg: config_lib.ExperimentConfig, run_dir: pathlib.Path
     if run_dir.is_file():
         raise ValueError(f"run.out_dir {run_dir} is a file, not a directory")
     if run_dir.is_dir() and not (run_dir / "last.json").exists() and not cfg.run.overwrite:
-        foreign = sorted(p.name for p in run_dir.iterdir() if p.name not in RUN_FILES and not p.name.startswith(("ckpt_", "best_value_")))
+        foreign = sorted(p.name for p in run_dir.iterdir() if p.name not in RUN_FILES and not p.name.startswith(("ckpt_", "best_value_", "value_")))
         if foreign:
             raise ValueError(f"run.out_dir {run_dir} is not empty and holds no run ({', '.join(foreign[:5])}"
                              f"{' ...' if len(foreign) > 5 else ''}); choose another folder or pass run.overwrite=true")
@@ -594,9 +595,19 @@ def run(cfg: config_lib.ExperimentConfig) -> dict[str, Any]:
         results["sweep"] = sweep_lib.results_by_value(swept, tcfg.seeds, per_seed)
     if not main:
         return results
-    if cfg.run.videos:
+    if cfg.run.videos and swept is None:
         results["media"] = media.episode_media(cfg, env, planner, _seed_params(state, 0), run_dir)
         if "video_error" in results["media"]:
             log(f"videos skipped: {results['media']['video_error']}")
+    elif cfg.run.videos:  # a sweep: each value's first seed, in value_<i>/ (videos/, clock.png)
+        results["media"] = {"per_value": []}
+        render_videos = True
+        for i, values in enumerate(swept.combinations()):
+            out = media.episode_media(cfg, env, planner, _seed_params(state, i * tcfg.seeds), run_dir / f"value_{i}",
+                                      render_videos=render_videos)
+            results["media"]["per_value"].append({"values": sweep_lib.plain_values(values), **out})
+            if "video_error" in out and render_videos:
+                log(f"videos skipped: {out['video_error']}")
+                render_videos = False  # no GL backend: the other values get their clock plots alone
     _io.atomic_write_text(run_dir / "results.json", json.dumps(results, indent=1, default=float) + "\n")
     return results

@@ -23,7 +23,7 @@ from secd_jax import evaluate
 WIDTH, HEIGHT = 320, 240
 
 
-def episode_media(cfg, env, planner, params, run_dir: pathlib.Path) -> dict[str, Any]:
+def episode_media(cfg, env, planner, params, run_dir: pathlib.Path, render_videos: bool = True) -> dict[str, Any]:
     """Videos + contact sheets of the first `cfg.run.videos` episodes and the clock plot of episode 0.
 
     Files: run_dir/videos/episode_<i>_<success|failure>.mp4 and .png (the contact sheet), one frame per
@@ -32,7 +32,7 @@ def episode_media(cfg, env, planner, params, run_dir: pathlib.Path) -> dict[str,
     steps (`evaluate.make_rollout(record_frames=...)`): robosuite's per-episode model leaves no states
     to replay. Returns {'clock_plot': path (methods with a clock), 'videos': [paths], 'video_error': why
     none were rendered (no GL backend on this machine), when so}; the run's results never depend on
-    rendering."""
+    rendering. render_videos=False: the clock plot alone (after a failed render of another model)."""
     from envs import render
 
     n = cfg.run.videos
@@ -42,6 +42,8 @@ def episode_media(cfg, env, planner, params, run_dir: pathlib.Path) -> dict[str,
     camera = getattr(env, "video_camera", "overview")
     out: dict[str, Any] = {}
     try:
+        if not render_videos:
+            raise render.NoGLBackend("videos not rendered (render_videos=False)")
         rollout = evaluate.make_rollout(env, planner, vcfg, record_qpos=not host,
                                         record_frames=(WIDTH, HEIGHT, camera) if host else None)
         res = jax.device_get(rollout(params, keys))

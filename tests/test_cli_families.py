@@ -7,6 +7,7 @@ checkpoints of their teachers' runs (EDM and DP) made here.
 """
 
 import json
+import pathlib
 import shutil
 
 import pytest
@@ -150,9 +151,15 @@ def test_secd_with_training_set_neighbour_positives_trains_and_reevaluates(workd
 def test_secd_sweep_trains_its_values_in_one_run_and_reports_them_by_value(workdir, capsys):
     """train.sweep: 2 lambda_clock values x 2 seeds = 4 models in one program; results group them by
     value, the checkpoint holds all four, and `secd eval --seed-index` re-evaluates any member."""
-    run = _train(workdir, "secd-D-sweep", [*FAMILIES["secd-D"], "--train.seeds=2",
+    run = _train(workdir, "secd-D-sweep", [*FAMILIES["secd-D"], "--train.seeds=2", "--run.videos=1",
                                           '--train.sweep={"policy.lambda_clock": [0.0, 2.0]}'])
     results = json.loads((run / "results.json").read_text())
+    # media for each value's first seed, in value_<i>/ (the clock plot at least; videos where GL renders)
+    per_value = results["media"]["per_value"]
+    assert [m["values"] for m in per_value] == [{"policy.lambda_clock": 0.0}, {"policy.lambda_clock": 2.0}]
+    for i, m in enumerate(per_value):
+        assert m["clock_plot"] == str(run / f"value_{i}" / "clock.png") and pathlib.Path(m["clock_plot"]).exists()
+    assert not (run / "clock.png").exists()
     sw = results["sweep"]
     assert sw["axes"] == {"policy.lambda_clock": [0.0, 2.0]} and sw["seeds"] == 2
     assert [m["seed"] for m in sw["members"]] == [0, 1, 0, 1]
