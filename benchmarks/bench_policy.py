@@ -210,10 +210,10 @@ def profile_calls(fn, n: int, trace_dir: str) -> dict:
 
 # ------------------------------------------------------------------------------------------- JAX child
 # Dense peak of the matrix units per second, for the MFU (model FLOPs utilisation) of a training step:
-# NVIDIA's data-sheet figures for the SXM cards (bf16 without sparsity; float32 runs its products on
-# the CUDA cores unless TF32 is allowed, which this project does not).
-PEAK_FLOPS = {"NVIDIA H100 80GB HBM3": {"bfloat16": 989.4e12, "float32": 66.9e12},
-              "NVIDIA H200": {"bfloat16": 989.4e12, "float32": 66.9e12}}
+# NVIDIA's data-sheet figures for the SXM cards, without sparsity. float32 is priced at the TF32 peak:
+# JAX's default matmul precision lets float32 products and convolutions run in TF32 on these cards.
+PEAK_FLOPS = {"NVIDIA H100 80GB HBM3": {"bfloat16": 989.4e12, "float32": 494.7e12},
+              "NVIDIA H200": {"bfloat16": 989.4e12, "float32": 494.7e12}}
 
 
 def _flops(compiled) -> float | None:
@@ -396,7 +396,9 @@ def jax_child(plan: dict, quick: bool, trace_root: str, widths: tuple[int, ...])
                 pipelined = _median_ms(queued, 1 if quick else 5, warmup=1) / SCAN_STEPS
             r = {"ms": best, "pipelined_ms_per_step": pipelined, "ms_runs": [ms, ms2], "samples_per_s": nb * K / (best / 1e3), "compile_s": compile_s,
                  "steps_per_call": per_call, "loss_finite": bool(jnp.isfinite(m["loss"])), "hlo": hlo,
-                 "flops_per_step": flops / per_call if flops else None}
+                 # XLA's cost analysis counts a while loop's body once, so a scanned program's figure
+                 # is already one step's (checked: /scan gives 1/20 of 20 steps' FLOPs if divided)
+                 "flops_per_step": flops}
             r["mfu"] = mfu(r["flops_per_step"], best, out["device_kind"], v["dtype"])
             if f"train:{name}" in profiles:
                 try:

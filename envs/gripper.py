@@ -23,6 +23,7 @@ from secd_jax.rotations import matrix_to_rot6d, rot6d_to_matrix
 
 N_ROBOT_Q = 8  # 3 slides + 3 hinges + 2 fingers
 R0 = np.diag(np.array([1.0, -1.0, -1.0], np.float32))  # numpy: a jnp constant would start a JAX backend at import
+R0.flags.writeable = False
 SETPOINT_OBS_KEY = "tcp_setpoint"  # the observation field holding the stored TCP set-point (both tasks)
 PITCH_ROLL_LIMIT = 1.2  # rad; keeps the ZYX extraction away from its singularity at |pitch| = pi/2
 

@@ -392,11 +392,11 @@ class GridSpec:
 
 def _preset_of(overrides: Sequence[str]) -> str:
     """The preset an axis label's overrides choose (`preset=NAME`), else ''."""
-    for item in overrides:
-        key, _, value = item.partition("=")
-        if key.strip().lstrip("-") == "preset":
-            return value.strip()
-    return ""
+    found = [item.partition("=")[2].strip() for item in overrides
+             if item.partition("=")[0].strip().lstrip("-") == "preset"]
+    if len(found) > 1:
+        raise ValueError(f"overrides {list(overrides)} choose a preset {len(found)} times: one 'preset=' per label")
+    return found[0] if found else ""
 
 
 def _without(coords, name):
@@ -728,11 +728,12 @@ GPU_MEMORY_SHARE = 0.9  # of a card's memory, split between the cells that share
 
 
 def slot_env(platform: str, slot: int, base: Mapping[str, str] | None = None,
-             cells_per_device: int = 1) -> dict[str, str]:
+             cells_per_device: int = 1, cards: int | None = None) -> dict[str, str]:
     """The environment of the worker on slot `slot`, which sees one device alone.
 
-    cuda/gpu: CUDA_VISIBLE_DEVICES is the (slot // cells_per_device)-th of the parent's visible cards
-    (all cards when unset). With cells_per_device = N > 1, N workers share each card, and each may take
+    cuda/gpu: CUDA_VISIBLE_DEVICES is the (slot % cards)-th of the parent's visible cards (all cards
+    when unset; cards=None: the slot-th), so that workers spread over the cards before any card gets a
+    second. With cells_per_device = N > 1, up to N workers share a card, and each may take
     GPU_MEMORY_SHARE / N of its memory (XLA_PYTHON_CLIENT_MEM_FRACTION, unless the parent set one):
     JAX's default preallocation of 75% would leave the second worker out of memory.
     cpu: one host device (a forced --xla_force_host_platform_device_count is dropped), the workers share
@@ -741,7 +742,7 @@ def slot_env(platform: str, slot: int, base: Mapping[str, str] | None = None,
     if isinstance(cells_per_device, bool) or not isinstance(cells_per_device, int) or cells_per_device < 1:
         raise ValueError(f"--cells-per-device must be an integer >= 1; got {cells_per_device!r}")
     if platform in ("gpu", "cuda"):
-        card = slot // cells_per_device
+        card = slot % cards if cards else slot
         visible = [v.strip() for v in env.get("CUDA_VISIBLE_DEVICES", "").split(",") if v.strip()]
         if visible and card >= len(visible):
             raise ValueError(f"device slot {slot} (card {card}) is not among "
@@ -804,6 +805,9 @@ def run_per_device(spec_path: str | pathlib.Path, *, only: Sequence[str] = (), m
     if platform != "cpu" and slots > count * cells_per_device:
         raise ValueError(f"--workers {slots} exceeds this machine's {count} {platform} device(s) x "
                          f"--cells-per-device {cells_per_device}")
+    # slots go round the cards (slot % count); a card then holds ceil(slots / count) workers at most,
+    # and each of them gets that share of its memory (fewer workers than cards x N: a larger share)
+    share = -(-slots // count) if platform != "cpu" else 1
     launch = launch or (lambda cell, env, log_path: _launch_worker(str(spec_path), cell, env, log_path))
     waiting: list[Cell] = []
     for cell in order:
@@ -849,7 +853,7 @@ def run_per_device(spec_path: str | pathlib.Path, *, only: Sequence[str] = (), m
                 free.remove(slot)
                 waiting.remove(cell)
                 log_path = log_dir / f"{cell.id}.log"
-                running[slot] = (cell, launch(cell, slot_env(platform, slot, cells_per_device=cells_per_device), log_path),
+                running[slot] = (cell, launch(cell, slot_env(platform, slot, cells_per_device=share, cards=count), log_path),
                                  time.monotonic(), log_path)
                 _log(f"grid {spec.name}: {cell.id} started on slot {slot} ({platform}), log {log_path}")
             if waiting and not running:

@@ -92,13 +92,15 @@ def _print_results(results: dict, run_dir: pathlib.Path) -> None:
         print(f"{', '.join(f'{k}={x}' for k, x in v['values'].items())}: best {best['mean']:.3f} +- {best['std']:.3f} "
               f"over {len(v['members'])} seed(s); its best checkpoint: {run_dir / f'best_value_{i}.npz'}")
     media = results.get("media", {})
-    if media:
-        if "clock_plot" in media:
-            print(f"clock plot: {media['clock_plot']}")
-        for v in media.get("videos", []):
-            print(f"video: {v} (contact sheet {pathlib.Path(v).with_suffix('.png')})")
-        if "video_error" in media:
-            print(f"videos skipped: {media['video_error']}")
+    # a sweep's media come per value (its first seed); a plain run's once
+    for m in media.get("per_value", [media] if media else []):
+        who = "" if "values" not in m else ", ".join(f"{k}={x}" for k, x in m["values"].items()) + ": "
+        if "clock_plot" in m:
+            print(f"{who}clock plot: {m['clock_plot']}")
+        for v in m.get("videos", []):
+            print(f"{who}video: {v} (contact sheet {pathlib.Path(v).with_suffix('.png')})")
+        if "video_error" in m:
+            print(f"{who}videos skipped: {m['video_error']}")
     print(f"results: {run_dir / 'results.json'}; metrics: {run_dir / 'metrics.jsonl'}")
 
 

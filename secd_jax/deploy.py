@@ -44,7 +44,6 @@ class ChunkedController:
         start_index: int | None = None,
     ):
         self.policy = policy
-        self.params = params
         self.obs_norm = obs_norm
         self.action_norm = action_norm
         self.n_execute = check_int("n_execute", n_execute, min_value=1, max_value=policy.horizon)
@@ -62,12 +61,12 @@ class ChunkedController:
 
         planner = policy_planner(policy, obs_norm, action_norm)
         # The batch-1 fast path (benchmarks/results/policy_flat_gpu_h100.json): the weights travel as one
-        # buffer per dtype, unflattened inside the program. Each call then passes a few arguments
-        # instead of every parameter leaf: on an H100 the host's share of a call fell from 0.22 to
-        # 0.085 ms, and queued calls went from 0.61 to 0.35 ms. The key is split inside the same program,
-        # so a chunk costs one dispatch, not two.
+        # buffer per dtype, unflattened inside the program, so a call passes a few arguments instead of
+        # every parameter leaf (the host's share of a call on an H100: 0.085 ms against 0.22). A call
+        # waited for, as here, is bound by its round trip more than by that share; what it saves here
+        # for certain is the second dispatch: the key is split inside the same program.
         self._layout = flat.layout_of(params)
-        self._flat_params = self._layout.flatten(params)
+        self.params = params  # the property below flattens it
 
         def plan(flat_params, history, key):
             key, sub = jax.random.split(key)
@@ -75,6 +74,16 @@ class ChunkedController:
             return chunk, phi, key
 
         self._plan = jax.jit(plan)
+
+    @property
+    def params(self) -> Any:
+        """The policy's parameters (a tree); assigning new ones of the same structure takes effect at
+        the next chunk."""
+        return self._layout.unflatten(self._flat_params)
+
+    @params.setter
+    def params(self, params: Any) -> None:
+        self._flat_params = self._layout.flatten(params)  # a tree of another structure or shape raises
 
     def reset(self) -> None:
         """Start an episode: history and action queue are emptied (the next obs is repeated)."""

@@ -601,10 +601,10 @@ def run(cfg: config_lib.ExperimentConfig) -> dict[str, Any]:
             log(f"videos skipped: {results['media']['video_error']}")
     elif cfg.run.videos:  # a sweep: each value's first seed, in value_<i>/ (videos/, clock.png)
         results["media"] = {"per_value": []}
-        render_videos = True
+        render_videos, rollouts = True, {}  # one compiled rollout for every value
         for i, values in enumerate(swept.combinations()):
             out = media.episode_media(cfg, env, planner, _seed_params(state, i * tcfg.seeds), run_dir / f"value_{i}",
-                                      render_videos=render_videos)
+                                      render_videos=render_videos, rollouts=rollouts)
             results["media"]["per_value"].append({"values": sweep_lib.plain_values(values), **out})
             if "video_error" in out and render_videos:
                 log(f"videos skipped: {out['video_error']}")

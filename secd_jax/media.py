@@ -23,7 +23,8 @@ from secd_jax import evaluate
 WIDTH, HEIGHT = 320, 240
 
 
-def episode_media(cfg, env, planner, params, run_dir: pathlib.Path, render_videos: bool = True) -> dict[str, Any]:
+def episode_media(cfg, env, planner, params, run_dir: pathlib.Path, render_videos: bool = True,
+                  rollouts: dict | None = None) -> dict[str, Any]:
     """Videos + contact sheets of the first `cfg.run.videos` episodes and the clock plot of episode 0.
 
     Files: run_dir/videos/episode_<i>_<success|failure>.mp4 and .png (the contact sheet), one frame per
@@ -32,7 +33,9 @@ def episode_media(cfg, env, planner, params, run_dir: pathlib.Path, render_video
     steps (`evaluate.make_rollout(record_frames=...)`): robosuite's per-episode model leaves no states
     to replay. Returns {'clock_plot': path (methods with a clock), 'videos': [paths], 'video_error': why
     none were rendered (no GL backend on this machine), when so}; the run's results never depend on
-    rendering. render_videos=False: the clock plot alone (after a failed render of another model)."""
+    rendering. render_videos=False: the clock plot alone (after a failed render of another model).
+    rollouts: a dict the caller keeps between calls for models of the same env, planner and config (a
+    sweep's values): the compiled rollouts are built once and reused."""
     from envs import render
 
     n = cfg.run.videos
@@ -41,15 +44,19 @@ def episode_media(cfg, env, planner, params, run_dir: pathlib.Path, render_video
     host = evaluate.host_simulated(env)
     camera = getattr(env, "video_camera", "overview")
     out: dict[str, Any] = {}
+    rollouts = {} if rollouts is None else rollouts
     try:
         if not render_videos:
             raise render.NoGLBackend("videos not rendered (render_videos=False)")
-        rollout = evaluate.make_rollout(env, planner, vcfg, record_qpos=not host,
-                                        record_frames=(WIDTH, HEIGHT, camera) if host else None)
-        res = jax.device_get(rollout(params, keys))
+        if "recording" not in rollouts:
+            rollouts["recording"] = evaluate.make_rollout(env, planner, vcfg, record_qpos=not host,
+                                                          record_frames=(WIDTH, HEIGHT, camera) if host else None)
+        res = jax.device_get(rollouts["recording"](params, keys))
     except render.NoGLBackend as exc:  # the workers could not render: the clock plot still comes from a plain run
         out["video_error"] = str(exc)
-        res = jax.device_get(evaluate.make_rollout(env, planner, vcfg)(params, keys))
+        if "plain" not in rollouts:
+            rollouts["plain"] = evaluate.make_rollout(env, planner, vcfg)
+        res = jax.device_get(rollouts["plain"](params, keys))
     if "phi" in res:  # methods with an execution clock
         out["clock_plot"] = str(plot_clock(res["phi"][0], res["length"][0], cfg.eval.n_execute, run_dir / "clock.png"))
     videos = []

@@ -160,6 +160,8 @@ def test_secd_sweep_trains_its_values_in_one_run_and_reports_them_by_value(workd
     for i, m in enumerate(per_value):
         assert m["clock_plot"] == str(run / f"value_{i}" / "clock.png") and pathlib.Path(m["clock_plot"]).exists()
     assert not (run / "clock.png").exists()
+    printed = capsys.readouterr().out
+    assert f"policy.lambda_clock=2.0: clock plot: {run / 'value_1' / 'clock.png'}" in printed
     sw = results["sweep"]
     assert sw["axes"] == {"policy.lambda_clock": [0.0, 2.0]} and sw["seeds"] == 2
     assert [m["seed"] for m in sw["members"]] == [0, 1, 0, 1]

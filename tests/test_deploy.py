@@ -78,3 +78,24 @@ def test_the_fast_path_plans_what_the_evaluator_plans():
     _, sub2 = jax.random.split(k1)
     chunk2, _ = planner(params, np.stack([obs, obs]), None, sub2)
     np.testing.assert_allclose(ctrl.last_chunk, np.asarray(chunk2), rtol=1e-5, atol=1e-6)
+
+
+def test_new_params_take_effect_at_the_next_chunk(controller):
+    """Two controllers of the same key: the one given other weights plans another chunk; given the
+    first weights back, the same chunk as the other."""
+    same = deploy.ChunkedController(POLICY, controller.params, controller.obs_norm, controller.action_norm,
+                                    jax.random.PRNGKey(3))
+    other = deploy.ChunkedController(POLICY, controller.params, controller.obs_norm, controller.action_norm,
+                                     jax.random.PRNGKey(3))
+    old = other.params
+    other.params = jax.tree.map(lambda x: x * 0.5, old)
+    obs = np.full(3, 0.2, np.float32)
+    same.act(obs), other.act(obs)
+    assert not np.allclose(same.last_chunk, other.last_chunk)
+    other.params = old
+    jax.tree.map(np.testing.assert_array_equal, other.params, old)
+    for _ in range(8):
+        same.act(obs), other.act(obs)
+    np.testing.assert_allclose(same.last_chunk, other.last_chunk)
+    with pytest.raises(ValueError):
+        other.params = {"unet": {}}

@@ -143,6 +143,9 @@ def test_a_cell_with_two_presets_and_a_preset_in_base_are_refused():
         grid.GridSpec.from_dict(_spec(base=list(BASE) + ["preset=cup_place"]))
     with pytest.raises(ValueError, match="unknown preset"):
         grid.GridSpec.from_dict(_spec(axes={"task": {"a": ["preset=nope"]}, "method": ["secd-D"]}))
+    with pytest.raises(ValueError, match="one 'preset=' per label"):
+        grid.GridSpec.from_dict(_spec(axes={"task": {"a": ["preset=cup_place", "preset=conveyor_cup"]},
+                                            "method": ["secd-D"]}))
 
 
 # ------------------------------------------------------------------ cells side by side (placement)
@@ -190,16 +193,16 @@ def test_the_per_device_parent_starts_no_jax_backend():
 
 
 def test_workers_that_share_a_card_split_its_memory():
-    # slots 0-2 on card 4, slots 3-5 on card 6: three cells per card, each may take 0.3 of it
-    envs = [grid.slot_env("cuda", s, {"CUDA_VISIBLE_DEVICES": "4,6"}, cells_per_device=3) for s in range(6)]
-    assert [e["CUDA_VISIBLE_DEVICES"] for e in envs] == ["4", "4", "4", "6", "6", "6"]
+    # six slots round two cards (4, 6): three cells per card, each may take 0.3 of it
+    envs = [grid.slot_env("cuda", s, {"CUDA_VISIBLE_DEVICES": "4,6"}, cells_per_device=3, cards=2) for s in range(6)]
+    assert [e["CUDA_VISIBLE_DEVICES"] for e in envs] == ["4", "6", "4", "6", "4", "6"]
     assert {e["XLA_PYTHON_CLIENT_MEM_FRACTION"] for e in envs} == {"0.300"}
     assert "XLA_PYTHON_CLIENT_MEM_FRACTION" not in grid.slot_env("cuda", 0, {})  # alone: JAX's default
     # a fraction the user set is kept
     assert grid.slot_env("cuda", 1, {"XLA_PYTHON_CLIENT_MEM_FRACTION": "0.2"},
                          cells_per_device=2)["XLA_PYTHON_CLIENT_MEM_FRACTION"] == "0.2"
     with pytest.raises(ValueError, match=r"card 2\) is not among"):
-        grid.slot_env("cuda", 4, {"CUDA_VISIBLE_DEVICES": "0,1"}, cells_per_device=2)
+        grid.slot_env("cuda", 2, {"CUDA_VISIBLE_DEVICES": "0,1"}, cells_per_device=2)
     with pytest.raises(ValueError, match="--cells-per-device must be an integer >= 1"):
         grid.slot_env("cuda", 0, {}, cells_per_device=0)
 
@@ -208,7 +211,8 @@ _FAKE_WORKER = """
 import json, os, sys, time
 t0 = time.time(); time.sleep(float(sys.argv[2]))
 json.dump({"cell": sys.argv[1], "start": t0, "end": time.time(), "slot": os.environ["SECD_GRID_SLOT"],
-           "cuda": os.environ.get("CUDA_VISIBLE_DEVICES")}, open(sys.argv[3], "w"))
+           "cuda": os.environ.get("CUDA_VISIBLE_DEVICES"), "mem": os.environ.get("XLA_PYTHON_CLIENT_MEM_FRACTION")},
+          open(sys.argv[3], "w"))
 sys.exit(int(sys.argv[4]))
 """
 
@@ -268,6 +272,18 @@ def test_cells_per_device_runs_cells_side_by_side_on_one_card(tmp_path):
     rec = list(_records(tmp_path).values())
     assert failed == {} and len(finished) == 2 and {r["cuda"] for r in rec} == {"0"}
     assert rec[0]["start"] < rec[1]["end"] and rec[1]["start"] < rec[0]["end"]  # at the same time
+    assert {r["mem"] for r in rec} == {"0.450"}
+
+
+def test_fewer_workers_than_cards_times_cells_spread_over_the_cards_first(tmp_path):
+    # 2 cards, up to 2 cells each, but 2 workers: one per card, each free to take 0.9 of it
+    path = tmp_path / "g.json"
+    path.write_text(json.dumps(_spec(axes={"method": ["secd-A", "secd-D"]}, out_dir=str(tmp_path / "g"))))
+    finished, failed = grid.run_per_device(path, devices=("cuda", 2), cells_per_device=2, workers=2,
+                                           launch=_fake_launcher(tmp_path), poll_s=0.05)
+    rec = list(_records(tmp_path).values())
+    assert failed == {} and sorted(r["cuda"] for r in rec) == ["0", "1"]
+    assert {r["mem"] for r in rec} == {None}  # alone on its card: JAX's own default
     with pytest.raises(ValueError, match="--workers must be an integer >= 1"):
         grid.run_per_device(path, devices=("cpu", 1), workers=0, launch=_fake_launcher(tmp_path))
 
