@@ -1,7 +1,7 @@
 """Mode coverage of the drifting-trained SECD variants on the toy tasks: one positive (P = 1) against
 neighbour positives (SECDConfig.positives='neighbors', issue #13 items 2-3).
 
-    python -m experiments.toy_modes --task three_modes --out experiments/results/diagnostics/toy_three_modes_cpu.json
+    python -m experiments.toy_modes --task three_modes --out experiments/results/diagnostics/toy_three_modes_1000steps_cpu.json
 
 Each setting trains `seeds` seeds in one program (`train.make_seeded_iteration`, vmap over seeds) and
 draws ONE latent per held-out observation, as at deployment. Per seed it reports each mode's fraction
@@ -43,7 +43,7 @@ class Setting:
 
     name: str
     policy: dict
-    steps: int = 300
+    steps: int = 1000  # at 300, two of four seeds of D had not yet left a one-mode state (diagnostics/toy_bimodal_coverage_search_cpu.json)
     batch_size: int = 32
     lr: float = 3e-3
     seeds: int = 4
