@@ -8,7 +8,7 @@ import pathlib
 import pytest
 
 from experiments import grid
-from secd_jax import experiment
+from secd_jax import config as config_lib, experiment
 
 SPECS = sorted((pathlib.Path(__file__).resolve().parents[1] / "experiments" / "specs").glob("*.[jp][sy]*"))
 TABLE1 = {"secd-D", "secd-A", "dp-ddim16", "onedp-s", "flow-9", "mp1", "cp"}
@@ -36,7 +36,11 @@ def test_every_cell_and_condition_builds_and_is_sized_for_one_gpu_call(path):
         assert cfg.task.name in TASKS and cfg.train.seeds == spec.seeds
         net = experiment.backbone_config(cfg.policy).network
         assert net.down_dims == (256, 512, 1024) and net.compute_dtype == "bfloat16" and net.fuse_film
-        assert cfg.train.steps == (20000 if table else cfg.train.steps) and cfg.eval.num_episodes == 1000
+        assert cfg.eval.num_episodes == 1000
+        if table:  # each task on its own preset, each method with that preset's recipe for it (steps too)
+            preset = cell.preset or spec.preset
+            assert preset == cfg.task.name, cell.id
+            assert cfg.train.steps == config_lib.from_preset(preset, [f"policy_name={cfg.policy_name}"]).train.steps
         assert cfg.run.eval_every * cfg.train.steps_per_iter == 2500 == cfg.run.checkpoint_every * cfg.train.steps_per_iter
         for cond in spec.conditions(cell):
             ccfg = grid.condition_config(spec, cell, cond)
@@ -64,7 +68,7 @@ def test_ablation_pairs_and_delay_reuse_the_trained_cells():
     t1, abl, pairs, delay = (_load(n) for n in ("sim_table1", "sim_ablation", "pairs", "delay"))
     assert {c.method for c in abl.cells()} == {"secd-A", "secd-B", "secd-C", "secd-D"}
     assert {c.task for c in abl.cells()} == TASKS
-    runs = lambda spec: {c.run_dir: c.overrides for c in spec.cells()}
+    runs = lambda spec: {c.run_dir: (c.preset or spec.preset, c.overrides) for c in spec.cells()}
     # shared run directories hold the same cell: the same overrides, so a cell trains once for every spec
     for a, b in ((t1, abl), (pairs, abl), (delay, t1)):
         shared = set(runs(a)) & set(runs(b))
