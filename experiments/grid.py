@@ -724,23 +724,21 @@ def local_devices() -> tuple[str, int]:
     return str(platform), int(count)
 
 
-GPU_MEMORY_SHARE = 0.9  # of a card's memory, split between the cells that share it (cells_per_device)
+GPU_MEMORY_SHARE = 0.9  # of a card's memory, split between the workers that share it (slot_env per_card)
 
 
 def slot_env(platform: str, slot: int, base: Mapping[str, str] | None = None,
-             cells_per_device: int = 1, cards: int | None = None) -> dict[str, str]:
+             per_card: int = 1, cards: int | None = None) -> dict[str, str]:
     """The environment of the worker on slot `slot`, which sees one device alone.
 
     cuda/gpu: CUDA_VISIBLE_DEVICES is the (slot % cards)-th of the parent's visible cards (all cards
     when unset; cards=None: the slot-th), so that workers spread over the cards before any card gets a
-    second. With cells_per_device = N > 1, up to N workers share a card, and each may take
+    second. With per_card = N > 1, up to N workers share a card, and each may take
     GPU_MEMORY_SHARE / N of its memory (XLA_PYTHON_CLIENT_MEM_FRACTION, unless the parent set one):
     JAX's default preallocation of 75% would leave the second worker out of memory.
     cpu: one host device (a forced --xla_force_host_platform_device_count is dropped), the workers share
     the cores. SECD_GRID_SLOT names the slot in the worker's log."""
     env = dict(os.environ if base is None else base)
-    if isinstance(cells_per_device, bool) or not isinstance(cells_per_device, int) or cells_per_device < 1:
-        raise ValueError(f"--cells-per-device must be an integer >= 1; got {cells_per_device!r}")
     if platform in ("gpu", "cuda"):
         card = slot % cards if cards else slot
         visible = [v.strip() for v in env.get("CUDA_VISIBLE_DEVICES", "").split(",") if v.strip()]
@@ -748,8 +746,8 @@ def slot_env(platform: str, slot: int, base: Mapping[str, str] | None = None,
             raise ValueError(f"device slot {slot} (card {card}) is not among "
                              f"CUDA_VISIBLE_DEVICES={env['CUDA_VISIBLE_DEVICES']}")
         env["CUDA_VISIBLE_DEVICES"] = visible[card] if visible else str(card)
-        if cells_per_device > 1 and "XLA_PYTHON_CLIENT_MEM_FRACTION" not in env:
-            env["XLA_PYTHON_CLIENT_MEM_FRACTION"] = f"{GPU_MEMORY_SHARE / cells_per_device:.3f}"
+        if per_card > 1 and "XLA_PYTHON_CLIENT_MEM_FRACTION" not in env:
+            env["XLA_PYTHON_CLIENT_MEM_FRACTION"] = f"{GPU_MEMORY_SHARE / per_card:.3f}"
     elif platform == "cpu":
         flags = re.sub(r"--xla_force_host_platform_device_count=\d+", "", env.get("XLA_FLAGS", ""))
         env["XLA_FLAGS"] = " ".join(flags.split())
@@ -798,7 +796,9 @@ def run_per_device(spec_path: str | pathlib.Path, *, only: Sequence[str] = (), m
     spec = load_spec(spec_path)
     _, order = _selection(spec, only, max_cells)
     platform, count = devices or local_devices()
-    slot_env(platform, 0, {}, cells_per_device)  # refuses a platform it cannot split, a bad share, up front
+    if isinstance(cells_per_device, bool) or not isinstance(cells_per_device, int) or cells_per_device < 1:
+        raise ValueError(f"--cells-per-device must be an integer >= 1; got {cells_per_device!r}")
+    slot_env(platform, 0, {})  # refuses a platform it cannot split before anything starts
     slots = count * cells_per_device if workers is None else workers
     if isinstance(slots, bool) or not isinstance(slots, int) or slots < 1:
         raise ValueError(f"--workers must be an integer >= 1; got {slots!r}")
@@ -853,7 +853,7 @@ def run_per_device(spec_path: str | pathlib.Path, *, only: Sequence[str] = (), m
                 free.remove(slot)
                 waiting.remove(cell)
                 log_path = log_dir / f"{cell.id}.log"
-                running[slot] = (cell, launch(cell, slot_env(platform, slot, cells_per_device=share, cards=count), log_path),
+                running[slot] = (cell, launch(cell, slot_env(platform, slot, per_card=share, cards=count), log_path),
                                  time.monotonic(), log_path)
                 _log(f"grid {spec.name}: {cell.id} started on slot {slot} ({platform}), log {log_path}")
             if waiting and not running:

@@ -74,6 +74,11 @@ def cmd_train(argv: list[str]) -> int:
     return 0
 
 
+def _values_text(values: dict) -> str:
+    """A sweep member's or value's settings as printed: 'policy.lambda_clock=0.1, train.lr_scale=2'."""
+    return ", ".join(f"{k}={v}" for k, v in values.items())
+
+
 def _print_results(results: dict, run_dir: pathlib.Path) -> None:
     final = results["final_eval"]
     print()
@@ -83,18 +88,18 @@ def _print_results(results: dict, run_dir: pathlib.Path) -> None:
     for s, (ev, rep) in enumerate(zip(final, results["per_seed"])):
         lo, hi = ev["success_ci95"]
         who = f"seed {s}" if not members else (
-            f"member {s} ({', '.join(f'{k}={v}' for k, v in members[s]['values'].items())}, seed {members[s]['seed']})")
+            f"member {s} ({_values_text(members[s]['values'])}, seed {members[s]['seed']})")
         print(f"{who}: final success {ev['success_rate']:.3f} over {ev['episodes']} episodes "
               f"(95% Wilson CI [{lo:.3f}, {hi:.3f}]); best {rep['best']:.3f}; mean of last evaluations "
               f"{[v for k, v in rep.items() if k.startswith('final')][0]:.3f}")
     for i, v in enumerate(results.get("sweep", {}).get("per_value", [])):
         best = v["across_seeds"]["best"]
-        print(f"{', '.join(f'{k}={x}' for k, x in v['values'].items())}: best {best['mean']:.3f} +- {best['std']:.3f} "
+        print(f"{_values_text(v['values'])}: best {best['mean']:.3f} +- {best['std']:.3f} "
               f"over {len(v['members'])} seed(s); its best checkpoint: {run_dir / f'best_value_{i}.npz'}")
     media = results.get("media", {})
     # a sweep's media come per value (its first seed); a plain run's once
     for m in media.get("per_value", [media] if media else []):
-        who = "" if "values" not in m else ", ".join(f"{k}={x}" for k, x in m["values"].items()) + ": "
+        who = "" if "values" not in m else _values_text(m["values"]) + ": "
         if "clock_plot" in m:
             print(f"{who}clock plot: {m['clock_plot']}")
         for v in m.get("videos", []):

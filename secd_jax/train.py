@@ -255,18 +255,21 @@ def make_iteration(policy: Policy, cfg: TrainConfig, sampler: Callable[[Any, jax
     return iteration
 
 
+def _map_params(convert: Callable, state: TrainState) -> TrainState:
+    """`convert` applied to the four parameter-shaped parts: params, AdamW moments, EMA params."""
+    return state._replace(params=convert(state.params),
+                          opt=state.opt._replace(mu=convert(state.opt.mu), nu=convert(state.opt.nu)),
+                          ema=state.ema._replace(params=convert(state.ema.params)))
+
+
 def flat_state(layout, state: TrainState) -> TrainState:
     """The state with params, AdamW moments and EMA params as `layout`'s flat group buffers."""
-    return state._replace(params=layout.flatten(state.params),
-                          opt=state.opt._replace(mu=layout.flatten(state.opt.mu), nu=layout.flatten(state.opt.nu)),
-                          ema=state.ema._replace(params=layout.flatten(state.ema.params)))
+    return _map_params(layout.flatten, state)
 
 
 def tree_state(layout, state: TrainState) -> TrainState:
     """`flat_state` undone: every buffer back to the parameter tree."""
-    return state._replace(params=layout.unflatten(state.params),
-                          opt=state.opt._replace(mu=layout.unflatten(state.opt.mu), nu=layout.unflatten(state.opt.nu)),
-                          ema=state.ema._replace(params=layout.unflatten(state.ema.params)))
+    return _map_params(layout.unflatten, state)
 
 
 def summarize(metrics: Mapping[str, jax.Array], *, seed_axis: bool = False) -> dict[str, jax.Array]:

@@ -194,17 +194,15 @@ def test_the_per_device_parent_starts_no_jax_backend():
 
 def test_workers_that_share_a_card_split_its_memory():
     # six slots round two cards (4, 6): three cells per card, each may take 0.3 of it
-    envs = [grid.slot_env("cuda", s, {"CUDA_VISIBLE_DEVICES": "4,6"}, cells_per_device=3, cards=2) for s in range(6)]
+    envs = [grid.slot_env("cuda", s, {"CUDA_VISIBLE_DEVICES": "4,6"}, per_card=3, cards=2) for s in range(6)]
     assert [e["CUDA_VISIBLE_DEVICES"] for e in envs] == ["4", "6", "4", "6", "4", "6"]
     assert {e["XLA_PYTHON_CLIENT_MEM_FRACTION"] for e in envs} == {"0.300"}
     assert "XLA_PYTHON_CLIENT_MEM_FRACTION" not in grid.slot_env("cuda", 0, {})  # alone: JAX's default
     # a fraction the user set is kept
     assert grid.slot_env("cuda", 1, {"XLA_PYTHON_CLIENT_MEM_FRACTION": "0.2"},
-                         cells_per_device=2)["XLA_PYTHON_CLIENT_MEM_FRACTION"] == "0.2"
+                         per_card=2)["XLA_PYTHON_CLIENT_MEM_FRACTION"] == "0.2"
     with pytest.raises(ValueError, match=r"card 2\) is not among"):
-        grid.slot_env("cuda", 2, {"CUDA_VISIBLE_DEVICES": "0,1"}, cells_per_device=2)
-    with pytest.raises(ValueError, match="--cells-per-device must be an integer >= 1"):
-        grid.slot_env("cuda", 0, {}, cells_per_device=0)
+        grid.slot_env("cuda", 2, {"CUDA_VISIBLE_DEVICES": "0,1"}, per_card=2)
 
 
 _FAKE_WORKER = """
