@@ -724,6 +724,7 @@ def local_devices() -> tuple[str, int]:
     return str(platform), int(count)
 
 
+STOP_GRACE_S = 180.0  # a stopped worker's time to finish its iteration (an evaluation, maybe) and checkpoint
 GPU_MEMORY_SHARE = 0.9  # of a card's memory, split between the workers that share it (slot_env per_card)
 
 
@@ -861,11 +862,14 @@ def run_per_device(spec_path: str | pathlib.Path, *, only: Sequence[str] = (), m
             if running:
                 time.sleep(poll_s)
     except BaseException:
+        if running:
+            _log(f"grid {spec.name}: stopping {[c.id for c, *_ in running.values()]}: each checkpoints the "
+                 f"iteration in flight and exits (up to {STOP_GRACE_S:.0f} s); the next run resumes them")
         for cell, proc, _, _ in running.values():
-            proc.terminate()  # a worker stopped here resumes from its newest checkpoint next time
+            proc.terminate()  # SIGTERM: the worker's StopOnSignal checkpoints, and the cell resumes from there
         for cell, proc, _, _ in running.values():
             try:
-                proc.wait(timeout=60)
+                proc.wait(timeout=STOP_GRACE_S)
             except subprocess.TimeoutExpired:
                 proc.kill()
         raise

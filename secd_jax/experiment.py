@@ -559,19 +559,24 @@ def run(cfg: config_lib.ExperimentConfig) -> dict[str, Any]:
     evaluator = progress.Evaluator(lambda st: evaluate_seeds(prep, seeds_rollout, st.ema.params, eval_keys),
                                    tcfg.members, every=cfg.run.eval_every, metrics_log=metrics_log, log=log,
                                    history=history)
+    checkpointer = (progress.Checkpointer(run_dir, every=cfg.run.checkpoint_every, keep_last=cfg.run.keep_last,
+                                          config=cfg_dict, normalizers={"obs": obs_norm, "action": action_norm},
+                                          evaluator=evaluator, values=None if swept is None else sweep_values(cfg, swept))
+                    if main else None)
+    stop = progress.StopOnSignal(checkpointer, log=log)
     callback = progress.compose(
         tcfg.steps_per_iter, tcfg.steps,
         metrics_log,
         progress.DivergenceGuard(cfg.run.max_skipped_fraction, every=cfg.run.log_every, log=log, swept=swept is not None),
         evaluator,
-        *([progress.Checkpointer(run_dir, every=cfg.run.checkpoint_every, keep_last=cfg.run.keep_last, config=cfg_dict,
-                                 normalizers={"obs": obs_norm, "action": action_norm}, evaluator=evaluator,
-                                 values=None if swept is None else sweep_values(cfg, swept))]
-          if main else []))
+        *([checkpointer] if main else []),
+        stop)
 
     t0 = time.time()
     try:
-        state = train.fit(policy, tcfg, dataset, sampler, state, callback=callback, progress=cfg.run.progress and main)
+        with stop:  # SIGINT / SIGTERM: checkpoint the iteration that ends, then progress.Interrupted
+            state = train.fit(policy, tcfg, dataset, sampler, state, callback=callback,
+                              progress=cfg.run.progress and main)
     finally:  # a diverged or interrupted run keeps every row written so far
         metrics_log.close()
     train_seconds = time.time() - t0

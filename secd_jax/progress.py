@@ -8,6 +8,7 @@ metrics, last) -> None`, called in order:
     DivergenceGuard  warns when updates were skipped as non-finite; raises TrainingDiverged past a fraction
     Evaluator        closed-loop evaluation of all seeds (one program) every `every` iterations; keeps the history
     Checkpointer     checkpoints every `every` iterations; best.npz by the seed-mean success
+    StopOnSignal     after SIGINT / SIGTERM: a checkpoint at the iteration that just ended, then Interrupted
 
 A piece is due at `iteration % every == 0` and always at the last iteration. The state carries a
 leading seed axis: `state.skipped` [S], per-seed metrics [S].
@@ -18,6 +19,9 @@ from __future__ import annotations
 import dataclasses
 import json
 import pathlib
+import signal
+import threading
+import time
 from typing import Any, Callable, Sequence
 
 import jax
@@ -31,6 +35,15 @@ Piece = Callable[[int, int, Any, dict, bool], None]
 
 class TrainingDiverged(RuntimeError):
     """Most optimiser updates of a seed were non-finite and skipped (`run.max_skipped_fraction`)."""
+
+
+class Interrupted(KeyboardInterrupt):
+    """Training stopped on a signal after checkpointing its last finished iteration (`StopOnSignal`);
+    `run.resume=true` continues from `step`."""
+
+    def __init__(self, step: int, signal_name: str):
+        super().__init__(f"stopped on {signal_name} at step {step}, checkpointed; run.resume=true continues")
+        self.step, self.signal_name = step, signal_name
 
 
 def compose(steps_per_iter: int, total_steps: int, *pieces: Piece) -> Callable[[int, Any, dict], None]:
@@ -174,6 +187,7 @@ class Checkpointer:
         self.best = max([h[-1]["success_rate"] for h in evaluator.history if h] or [-1.0])
         self.values = list(values or ())
         self.value_best = [self._resumed_value_best(i) for i in range(len(self.values))]
+        self.saved_step: int | None = None
 
     def _resumed_value_best(self, i: int) -> float:
         meta = self.run_dir / f"best_value_{i}.json"
@@ -183,8 +197,12 @@ class Checkpointer:
             return -1.0
 
     def __call__(self, iteration: int, step: int, state, metrics: dict, last: bool) -> None:
-        if not _due(iteration, self.every, last):
-            return
+        if _due(iteration, self.every, last):
+            self.save(step, state)
+
+    def save(self, step: int, state) -> None:
+        """A checkpoint of `state` at `step` now (due or not: `StopOnSignal` calls it on a stop)."""
+        self.saved_step = step
         history = self.evaluator.history
         mean_rate = float(np.mean([h[-1]["success_rate"] for h in history])) if all(history) else -1.0
         is_best = self.evaluator.evaluated and mean_rate > self.best
@@ -205,3 +223,50 @@ class Checkpointer:
             checkpoint.write(self.run_dir / f"best_value_{i}.npz", step, {"state": mine, "normalizers": self.normalizers},
                              config=v["config"], metrics={"eval_history": [history[m] for m in members]},
                              value_mean=rate, sweep_values=v["values"], swept_run_members=list(members))
+
+
+class StopOnSignal:
+    """A graceful stop: while `with` holds it, SIGINT and SIGTERM only set `requested` (the iteration
+    in flight runs to its end, with its evaluation if due); the piece then checkpoints that iteration
+    (unless the Checkpointer just did) and raises `Interrupted`. A run cut off by `timeout -s INT` or
+    a grid's worker stopping so loses nothing but the iteration in flight, not everything since the
+    last periodic checkpoint. A second signal more than `force_after_s` after the first raises
+    KeyboardInterrupt at once (an impatient Ctrl-C); one sooner is the same stop arriving twice (a
+    process group's SIGINT and then its parent's SIGTERM). Outside the main thread, or without a
+    checkpointer (not the writing process), it installs nothing / only raises."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self, checkpointer: Checkpointer | None, *, log: Callable[[str], None], force_after_s: float = 5.0):
+        self.checkpointer, self.log, self.force_after_s = checkpointer, log, force_after_s
+        self.requested: str | None = None
+        self._first = 0.0
+        self._previous: dict = {}
+
+    def _handle(self, signum, frame) -> None:
+        name = signal.Signals(signum).name
+        if self.requested is None:
+            self.requested, self._first = name, time.monotonic()
+            self.log(f"{name}: stopping after the iteration in flight, with a checkpoint (again after "
+                     f"{self.force_after_s:.0f} s to stop at once)")
+        elif time.monotonic() - self._first > self.force_after_s:
+            raise KeyboardInterrupt(f"second {name}: stopped at once, after the last checkpoint")
+
+    def __enter__(self) -> "StopOnSignal":
+        if threading.current_thread() is threading.main_thread():
+            for sig in self.SIGNALS:
+                self._previous[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+        self._previous.clear()
+
+    def __call__(self, iteration: int, step: int, state, metrics: dict, last: bool) -> None:
+        if self.requested is None or last:
+            return
+        if self.checkpointer is not None and self.checkpointer.saved_step != step:
+            self.checkpointer.save(step, state)
+        self.log(f"{self.requested}: checkpointed step {step}; run.resume=true continues from it")
+        raise Interrupted(step, self.requested)

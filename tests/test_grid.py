@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 import pathlib
+import signal
 
 import numpy as np
 import pytest
@@ -351,16 +353,17 @@ def test_tiny_grid_runs_is_interrupted_resumes_skips_and_reports_its_cells_numbe
     assert ran == [teacher.run_dir]
     assert grid.cell_state(spec, teacher)["state"] == "done" and grid.cell_state(spec, student)["state"] == "pending"
 
-    # 2. killed inside the student after its first checkpoint (step 2 of 4)
+    # 2. a real SIGINT inside the student's first iteration (step 2 of 4), as `timeout -s INT` sends it:
+    # the iteration ends, is checkpointed, and the run stops (experiment.run's StopOnSignal)
     original = progress.Checkpointer.__call__
 
-    def killed_after_first_checkpoint(self, iteration, step, state, metrics, last):
-        original(self, iteration, step, state, metrics, last)
+    def interrupted_in_first_iteration(self, iteration, step, state, metrics, last):
         if step == 2:
-            raise KeyboardInterrupt
+            os.kill(os.getpid(), signal.SIGINT)
+        original(self, iteration, step, state, metrics, last)
 
-    monkeypatch.setattr(progress.Checkpointer, "__call__", killed_after_first_checkpoint)
-    with pytest.raises(KeyboardInterrupt):
+    monkeypatch.setattr(progress.Checkpointer, "__call__", interrupted_in_first_iteration)
+    with pytest.raises(progress.Interrupted, match="at step 2"):
         grid.run(spec)
     monkeypatch.setattr(progress.Checkpointer, "__call__", original)
     st = grid.cell_state(spec, student)

@@ -128,3 +128,72 @@ def test_a_sweep_writes_each_values_own_best_with_that_values_members_and_config
     assert ck2.value_best == [0.5, 0.95]
     progress.compose(10, 40, ev2, ck2)(4, {"w": jnp.zeros((4, 3)), "skipped": jnp.zeros(4)}, {})
     assert checkpoint.load(tmp_path / "best_value_0.npz")[1]["step"] == 20
+
+
+def _stop_run(tmp_path, monkeypatch, *, signal_at: int, every: int, sig):
+    """A fake 6-iteration run of 10 steps each (checkpoints every `every`) that receives `sig` while
+    iteration `signal_at` is in flight; returns (saved steps, the exception, the log)."""
+    import os
+
+    saved, logged = [], []
+    monkeypatch.setattr(progress.checkpoint, "save", lambda run_dir, step, tree, **kw: saved.append(step))
+    log = progress.MetricsLog(tmp_path / "m.jsonl", every=1, append=False)
+    ev = progress.Evaluator(lambda st: [{"success_rate": 0.5, "success_ci95": [0.4, 0.6]}], 1, every=3,
+                            metrics_log=log, log=lambda m: None)
+    ck = progress.Checkpointer(tmp_path, every=every, keep_last=2, config={}, normalizers={}, evaluator=ev)
+    stop = progress.StopOnSignal(ck, log=logged.append)
+    cb = progress.compose(10, 60, log, ev, ck, stop)
+    raised = None
+    with stop:
+        try:
+            for it in range(1, 7):
+                if it == signal_at:
+                    os.kill(os.getpid(), sig)  # arrives "during" the iteration: the handler only notes it
+                cb(it, _state([0]), {})
+        except progress.Interrupted as e:
+            raised = e
+    log.close()
+    return saved, raised, logged
+
+
+@pytest.mark.parametrize("sig_name", ["SIGINT", "SIGTERM"])
+def test_a_signal_stops_after_the_iteration_in_flight_with_its_checkpoint(tmp_path, monkeypatch, sig_name):
+    """Before StopOnSignal a SIGINT raised KeyboardInterrupt wherever it landed, and the run kept only
+    its last periodic checkpoint (here step 0: none): a 10-minute GPU call cut by `timeout -s INT` lost
+    everything since. Now the iteration in flight ends, is checkpointed, and Interrupted names its step."""
+    import signal
+
+    saved, raised, logged = _stop_run(tmp_path, monkeypatch, signal_at=2, every=100, sig=getattr(signal, sig_name))
+    assert saved == [20]  # not due (every 100, not last): saved because of the stop
+    assert isinstance(raised, progress.Interrupted) and isinstance(raised, KeyboardInterrupt)
+    assert raised.step == 20 and raised.signal_name == sig_name
+    assert "stopping after the iteration in flight" in logged[0] and "checkpointed step 20" in logged[-1]
+    # the handlers are restored on leaving
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+def test_a_stop_on_a_checkpointed_iteration_does_not_write_it_twice(tmp_path, monkeypatch):
+    import signal
+
+    saved, raised, _ = _stop_run(tmp_path, monkeypatch, signal_at=3, every=3, sig=signal.SIGINT)
+    assert saved == [30] and raised.step == 30
+
+
+def test_the_same_stop_twice_is_one_stop_but_a_late_second_signal_stops_at_once(tmp_path, monkeypatch):
+    import os
+    import signal
+
+    stop = progress.StopOnSignal(None, log=lambda m: None, force_after_s=0.05)
+    with stop:
+        os.kill(os.getpid(), signal.SIGINT)
+        os.kill(os.getpid(), signal.SIGTERM)  # a process group's SIGINT, then the grid parent's SIGTERM
+        assert stop.requested == "SIGINT"
+        import time
+
+        time.sleep(0.1)
+        with pytest.raises(KeyboardInterrupt, match="stopped at once"):
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.1)  # the handler runs between bytecodes
+    with pytest.raises(progress.Interrupted):  # no checkpointer (not the writing process): it only raises
+        stop(1, 10, None, {}, False)
+    stop(6, 60, None, {}, True)  # the last iteration finishes the run normally
