@@ -529,8 +529,10 @@ def _condition_done(cell: Cell, cond: Condition) -> bool:
 
 
 def cell_state(spec: GridSpec, cell: Cell) -> dict[str, Any]:
-    """{'state': 'done' | 'evaluating' | 'partial' | 'pending', 'step', 'steps', 'conditions': {name: bool}}:
-    done = results.json holds the full step count and every eval condition is written."""
+    """{'state': 'done' | 'evaluating' | 'partial' | 'pending' | 'broken', 'step', 'steps', 'conditions':
+    {name: bool}} (+ 'problem' when broken): done = results.json holds the full step count and every
+    eval condition is written; broken = an unfinished run directory with no readable checkpoint (its
+    files were copied without the .npz, or lost), which cannot resume."""
     from secd_jax import checkpoint
 
     steps = cell_config(spec, cell).train.steps
@@ -540,7 +542,11 @@ def cell_state(spec: GridSpec, cell: Cell) -> dict[str, Any]:
     conditions = {c.name: trained and _condition_done(cell, c) for c in spec.conditions(cell)}
     step = int(res["steps"]) if trained else 0
     if not trained and run_dir.is_dir():
-        latest = checkpoint.latest(run_dir)
+        try:
+            latest = checkpoint.latest(run_dir)
+        except ValueError as exc:
+            return {"state": "broken", "step": 0, "steps": steps, "conditions": conditions,
+                    "problem": f"{exc}; remove {run_dir} to train the cell afresh"}
         step = int(re.sub(r"\D", "", latest.stem) or 0) if latest is not None else 0
     if trained:
         state = "done" if all(conditions.values()) else "evaluating"
@@ -651,18 +657,21 @@ def _selection(spec: GridSpec, only: Sequence[str], max_cells: int | None) -> tu
 
 
 def run(spec: GridSpec, *, only: Sequence[str] = (), max_cells: int | None = None, runner=None,
-        placement: str = "sequential") -> list[str]:
+        placement: str = "sequential", keep_checkpoints: str = "last") -> list[str]:
     """Run the grid's unfinished cells (teachers first), one at a time; returns the ids that did work.
 
     only: cell ids to run (their teachers are added); max_cells: stop after this many cells did work
     (finished cells that are skipped do not count). runner: `experiment.run` (a test may wrap it).
     placement: 'sequential' (each cell on `train.devices` as its config says, 1 by default) or 'shard'
     (each cell data-parallel over every device, `train.devices=auto`; see secd_jax.parallel).
+    keep_checkpoints: what a finished cell keeps on disk (`prune_checkpoints`).
     """
     from secd_jax import _io, experiment
     from experiments.results import git_commit
 
     runner = runner or experiment.run
+    if keep_checkpoints not in KEEP_CHECKPOINTS:
+        raise ValueError(f"--keep-checkpoints must be one of {KEEP_CHECKPOINTS}; got {keep_checkpoints!r}")
     if placement not in ("sequential", "shard"):
         raise ValueError(f"placement {placement!r} is not run in this process: 'sequential' or 'shard' here, "
                          "'per-device' through run_per_device")
@@ -677,6 +686,8 @@ def run(spec: GridSpec, *, only: Sequence[str] = (), max_cells: int | None = Non
         if max_cells is not None and len(worked) >= max_cells:
             _log(f"{head}: {st['state']}; stopping after --max-cells {max_cells}")
             break
+        if st["state"] == "broken":
+            raise ValueError(f"{head}: {st['problem']}")
         worked.append(cell.id)
         if st["state"] in ("pending", "partial"):
             if cell.teacher:
@@ -702,7 +713,36 @@ def run(spec: GridSpec, *, only: Sequence[str] = (), max_cells: int | None = Non
             doc = evaluate_condition(cell, cond)
             _log(f"{head}: {cond.name}: success per seed {[r['success_rate'] for r in doc['per_seed']]}"
                  f" ({latency.describe(doc)})")
+        freed = prune_checkpoints(cell, keep_checkpoints)
+        if freed:
+            _log(f"{head}: done; removed {freed / 1e9:.1f} GB of checkpoints (--keep-checkpoints {keep_checkpoints})")
     return worked
+
+
+KEEP_CHECKPOINTS = ("all", "last", "best")
+
+
+def prune_checkpoints(cell: Cell, keep: str) -> int:
+    """A finished cell's checkpoint files beyond what `keep` asks; returns the bytes freed.
+
+    all: every file the run kept (`run.keep_last`); last: best.npz (its conditions and students read
+    it) and the newest checkpoint (a longer run of the same cell resumes from it); best: best.npz only
+    (the cell can then be evaluated, not extended). A full-size 3-seed checkpoint is ~3 GB: a grid that
+    keeps every file of every cell outgrows a 64 GB disk within a dozen cells. The checkpoints' .json
+    metadata stays, and so does each best_value_<i>.npz of a swept cell."""
+    if keep not in KEEP_CHECKPOINTS:
+        raise ValueError(f"--keep-checkpoints must be one of {KEEP_CHECKPOINTS}; got {keep!r}")
+    run_dir = pathlib.Path(cell.run_dir)
+    ckpts = sorted(run_dir.glob("ckpt_*.npz"))
+    doomed = [] if keep == "all" else ckpts[:-1] if keep == "last" else ckpts
+    freed = 0
+    for path in doomed:
+        st = path.stat()
+        freed += st.st_size if st.st_nlink == 1 else 0  # a hard link to best.npz frees nothing
+        path.unlink()
+    if keep == "best" and doomed:
+        (run_dir / "last.json").unlink(missing_ok=True)  # it named a checkpoint that is gone
+    return freed
 
 
 # ------------------------------------------------------------------------- cells side by side
@@ -761,10 +801,12 @@ def slot_env(platform: str, slot: int, base: Mapping[str, str] | None = None,
     return env
 
 
-def _launch_worker(spec_path: str, cell: Cell, env: Mapping[str, str], log_path: pathlib.Path) -> subprocess.Popen:
+def _launch_worker(spec_path: str, cell: Cell, env: Mapping[str, str], log_path: pathlib.Path,
+                   keep_checkpoints: str = "last") -> subprocess.Popen:
     """`secd grid run SPEC --only CELL` in a child process, its output appended to log_path."""
     with open(log_path, "ab") as log:
-        return subprocess.Popen([sys.executable, "-m", "experiments.grid", "run", str(spec_path), "--only", cell.id],
+        return subprocess.Popen([sys.executable, "-m", "experiments.grid", "run", str(spec_path), "--only", cell.id,
+                                 "--keep-checkpoints", keep_checkpoints],
                                 env=dict(env), stdout=log, stderr=subprocess.STDOUT)
 
 
@@ -777,7 +819,8 @@ def _tail(path: pathlib.Path, lines: int = 20) -> str:
 
 def run_per_device(spec_path: str | pathlib.Path, *, only: Sequence[str] = (), max_cells: int | None = None,
                    workers: int | None = None, devices: tuple[str, int] | None = None, launch=None,
-                   poll_s: float = 2.0, cells_per_device: int = 1) -> tuple[list[str], dict[str, str]]:
+                   poll_s: float = 2.0, cells_per_device: int = 1,
+                   keep_checkpoints: str = "last") -> tuple[list[str], dict[str, str]]:
     """Run the grid's unfinished cells side by side, one worker process per local device, each seeing
     only its own device (`slot_env`); returns (ids that finished, {id: why} of those that failed).
 
@@ -809,11 +852,18 @@ def run_per_device(spec_path: str | pathlib.Path, *, only: Sequence[str] = (), m
     # slots go round the cards (slot % count); a card then holds ceil(slots / count) workers at most,
     # and each of them gets that share of its memory (fewer workers than cards x N: a larger share)
     share = -(-slots // count) if platform != "cpu" else 1
-    launch = launch or (lambda cell, env, log_path: _launch_worker(str(spec_path), cell, env, log_path))
+    if keep_checkpoints not in KEEP_CHECKPOINTS:
+        raise ValueError(f"--keep-checkpoints must be one of {KEEP_CHECKPOINTS}; got {keep_checkpoints!r}")
+    launch = launch or (lambda cell, env, log_path: _launch_worker(str(spec_path), cell, env, log_path, keep_checkpoints))
     waiting: list[Cell] = []
+    failed: dict[str, str] = {}
     for cell in order:
-        if cell_state(spec, cell)["state"] == "done":
+        st = cell_state(spec, cell)
+        if st["state"] == "done":
             _log(f"grid {spec.name}: {cell.id}: done, skipped")
+        elif st["state"] == "broken":
+            failed[cell.id] = st["problem"]
+            _log(f"grid {spec.name}: {cell.id} not started: {st['problem']}")
         else:
             waiting.append(cell)
     if max_cells is not None:
@@ -823,7 +873,6 @@ def run_per_device(spec_path: str | pathlib.Path, *, only: Sequence[str] = (), m
     _log(f"grid {spec.name}: {len(waiting)} cell(s) to run on {slots} {platform} worker(s)")
     free, running = list(range(slots)), {}
     finished: list[str] = []
-    failed: dict[str, str] = {}
     try:
         while waiting or running:
             for slot, (cell, proc, t0, log_path) in list(running.items()):
@@ -890,7 +939,7 @@ def status_lines(spec: GridSpec) -> list[str]:
         lines.append(f"  {cell.id:<40} {st['state']:<10} step {st['step']}/{st['steps']}"
                      + (f"  teacher {cell.teacher}" if cell.teacher else "")
                      + ("  (teacher only)" if cell.teacher_only else "") + (f"  preset {cell.preset}" if cell.preset else "")
-                     + (f"  eval: {conds}" if conds else ""))
+                     + (f"  eval: {conds}" if conds else "") + (f"\n      {st['problem']}" if "problem" in st else ""))
     lines.append("  " + ", ".join(f"{v} {k}" for k, v in sorted(counts.items())))
     return lines
 
@@ -1124,6 +1173,9 @@ def main(argv: list[str] | None = None) -> int:
                         "on the CPU any number)")
     r.add_argument("--cells-per-device", type=int, default=1,
                    help="per-device on GPUs: cells that share one card, each with its share of its memory")
+    r.add_argument("--keep-checkpoints", choices=KEEP_CHECKPOINTS, default="last",
+                   help="what a finished cell keeps: all its checkpoints; last: best.npz and the newest "
+                        "(default); best: best.npz only (~3 GB per full-size 3-seed cell)")
     s = sub.add_parser("status", help="each cell's state")
     s.add_argument("spec")
     t = sub.add_parser("report", help="tables, plots and experiments/results/<name>.json")
@@ -1140,9 +1192,10 @@ def main(argv: list[str] | None = None) -> int:
         failed: dict[str, str] = {}
         if a.placement == "per-device":
             worked, failed = run_per_device(a.spec, only=only, max_cells=a.max_cells, workers=a.workers,
-                                            cells_per_device=a.cells_per_device)
+                                            cells_per_device=a.cells_per_device, keep_checkpoints=a.keep_checkpoints)
         else:
-            worked = run(spec, only=only, max_cells=a.max_cells, placement=a.placement)
+            worked = run(spec, only=only, max_cells=a.max_cells, placement=a.placement,
+                         keep_checkpoints=a.keep_checkpoints)
         print("\n".join(status_lines(spec)))
         print(f"ran {len(worked)} cell(s): {', '.join(worked) or 'none'}")
         if failed:

@@ -90,14 +90,29 @@ def save(
     name = f"ckpt_{int(step):08d}"
     meta = write(run / f"{name}.npz", step, tree, config=config, metrics=metrics)
     if is_best:
-        tmp = _io.temp_path(run / "best.npz")
-        shutil.copyfile(run / f"{name}.npz", tmp)
-        _io.commit(tmp, run / "best.npz")
+        _share(run / f"{name}.npz", run / "best.npz")
         _atomic_json(run / "best.json", dict(meta, source=name))
     # The pointer moves last: until here the previous checkpoint stays the one `latest` returns.
     _atomic_json(run / "last.json", {"checkpoint": name, "step": int(step)})
     _prune(run, keep_last)
     return run / f"{name}.npz"
+
+
+def _share(src: pathlib.Path, dst: pathlib.Path) -> None:
+    """`dst` becomes a copy of the finished file `src`, atomically: a hard link where the file system
+    has them (no second copy on disk: checkpoint files are never written in place, so sharing is safe,
+    and pruning `src` leaves `dst` whole), else a byte copy. A full-size 3-seed checkpoint is ~3 GB, and
+    the copy used to double it for every run whose newest checkpoint is its best."""
+    tmp = _io.temp_path(dst)
+    try:
+        try:
+            os.link(src, tmp)
+        except OSError:  # no hard links here (some network / FAT file systems): copy
+            shutil.copyfile(src, tmp)
+        _io.commit(tmp, dst)
+    finally:
+        if os.path.lexists(tmp):
+            os.remove(tmp)
 
 
 def write(path: str | os.PathLike, step: int, tree: Any, *, config: Mapping[str, Any],

@@ -130,3 +130,26 @@ def test_config_differences_and_overrides():
         config_lib.apply_overrides(cfg, ["train.seeds=two"])
     with pytest.raises(ValueError, match="variant must be one of"):
         config_lib.apply_overrides(cfg, ["policy.variant=Z"])
+
+
+def test_best_shares_the_checkpoints_bytes_on_disk_and_outlives_its_pruning(tmp_path, monkeypatch):
+    """best.npz was a byte copy: a 3-seed full-size run held ~3 GB twice whenever its newest checkpoint
+    was its best, and a GPU grid of three such cells filled the 64 GB disk. Now it is a hard link;
+    where links fail it is still a whole copy."""
+
+    checkpoint.save(tmp_path, 1, {"w": np.arange(4.0)}, config={}, keep_last=1, is_best=True)
+    ckpt, best = tmp_path / "ckpt_00000001.npz", tmp_path / "best.npz"
+    assert os.stat(ckpt).st_ino == os.stat(best).st_ino and os.stat(best).st_nlink == 2
+    checkpoint.save(tmp_path, 2, {"w": np.zeros(4)}, config={}, keep_last=1)  # prunes ckpt 1
+    assert not ckpt.exists() and os.stat(best).st_nlink == 1
+    np.testing.assert_array_equal(checkpoint.load(best)[0]["w"], np.arange(4.0))
+    assert checkpoint.load(best)[1]["step"] == 1 and json.loads((tmp_path / "best.json").read_text())["source"] == ckpt.stem
+
+    def no_links(src, dst):
+        raise OSError("no hard links on this file system")
+
+    monkeypatch.setattr(checkpoint.os, "link", no_links)
+    checkpoint.save(tmp_path, 3, {"w": np.full(4, 3.0)}, config={}, keep_last=1, is_best=True)
+    assert os.stat(best).st_ino != os.stat(tmp_path / "ckpt_00000003.npz").st_ino
+    np.testing.assert_array_equal(checkpoint.load(best)[0]["w"], np.full(4, 3.0))
+    assert not list(tmp_path.glob(".*.tmp-*"))

@@ -539,3 +539,62 @@ def test_a_swept_cells_conditions_evaluate_each_value_at_its_own_best(tmp_path):
     # a value's best moved on (a resumed cell): the condition is stale
     checkpoint.write(run / "best_value_1.npz", 5, {"state": {"w": np.zeros((2, 1))}, "normalizers": norm}, config={})
     assert not grid._condition_done(cell, cond)
+
+
+@pytest.mark.parametrize("keep, left", [("all", ["ckpt_00000002", "ckpt_00000004"]), ("last", ["ckpt_00000004"]),
+                                        ("best", [])])
+def test_a_finished_cell_keeps_the_checkpoints_asked_for_and_always_its_best(tmp_path, keep, left):
+    """On the H100, a sim_table1 call's third set of cells filled the 64 GB disk with checkpoints of
+    cells that had finished (3 GB per 3-seed checkpoint, keep_last of them each, plus a best.npz copy),
+    and the call's results were lost with the machine. A finished cell now keeps what
+    --keep-checkpoints asks; its best.npz (read by its conditions and students) always stays."""
+    from secd_jax import checkpoint
+
+    spec = grid.GridSpec.from_dict(_spec(axes={"method": ["secd-D"]}, eval={}, out_dir=str(tmp_path)))
+    cell = spec.cells()[0]
+
+    def runner(cfg):  # a finished run: two checkpoints, the first its best, and results.json
+        for step, best in ((2, True), (4, False)):
+            checkpoint.save(cfg.run.out_dir, step, {"w": np.full(1000, float(step))}, config={}, keep_last=3, is_best=best)
+        (pathlib.Path(cfg.run.out_dir) / "results.json").write_text(json.dumps({"steps": cfg.train.steps}))
+
+    assert grid.run(spec, runner=runner, keep_checkpoints=keep) == [cell.id]
+    run_dir = pathlib.Path(cell.run_dir)
+    assert sorted(p.stem for p in run_dir.glob("ckpt_*.npz")) == left
+    np.testing.assert_array_equal(checkpoint.load(run_dir / "best.npz")[0]["w"], np.full(1000, 2.0))
+    assert grid.cell_state(spec, cell)["state"] == "done" and (run_dir / "ckpt_00000002.json").exists()
+    # what pruning the rest frees: ckpt 4's bytes; ckpt 2 is best.npz's hard link and frees nothing
+    unique = (run_dir / "ckpt_00000004.npz").stat().st_size if left else 0
+    assert grid.prune_checkpoints(cell, "best") == unique and (unique > 8000 or not left)
+    assert not (run_dir / "last.json").exists()
+    with pytest.raises(ValueError, match="--keep-checkpoints must be one of"):
+        grid.run(spec, runner=runner, keep_checkpoints="none")
+
+
+def test_a_run_directory_without_its_checkpoint_is_broken_not_a_crash_of_status(tmp_path, capsys):
+    """A cell directory brought back from a GPU machine without its .npz (the checkpoints stay there)
+    made `secd grid status` die with a traceback. It is now 'broken', with the way out, and neither run
+    path trains over it."""
+    path = tmp_path / "g.json"
+    path.write_text(json.dumps(_spec(axes={"method": ["onedp-s", "dp-ddim16", "secd-D"]}, eval={}, out_dir=str(tmp_path / "g"))))
+    spec = grid.load_spec(path)
+    ids = {c.method: c for c in spec.cells()}
+    teacher = pathlib.Path(ids["dp-ddim16"].run_dir)
+    teacher.mkdir(parents=True)
+    (teacher / "last.json").write_text(json.dumps({"checkpoint": "ckpt_00000002", "step": 2}))
+    (teacher / "ckpt_00000002.json").write_text("{}")
+    st = grid.cell_state(spec, ids["dp-ddim16"])
+    assert st["state"] == "broken" and f"remove {teacher}" in st["problem"]
+    assert cli_status(path) and "1 broken" in capsys.readouterr().out
+    with pytest.raises(ValueError, match="holds no readable checkpoint"):
+        grid.run(spec, runner=lambda cfg: pytest.fail("trained over a broken cell"))
+    finished, failed = grid.run_per_device(path, devices=("cpu", 1), workers=1, poll_s=0.05,
+                                           launch=_fake_launcher(tmp_path))
+    assert finished == [ids["secd-D"].id] and "no readable checkpoint" in failed[ids["dp-ddim16"].id]
+    assert "teacher" in failed[ids["onedp-s"].id]  # its student waits for a teacher that cannot finish
+
+
+def cli_status(path) -> bool:
+    from secd_jax import cli
+
+    return cli.main(["grid", "status", str(path)]) == 0
