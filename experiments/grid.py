@@ -833,7 +833,8 @@ def run_per_device(spec_path: str | pathlib.Path, *, only: Sequence[str] = (), m
     workers: parallel cells (default: local devices x cells_per_device; on the CPU any number, sharing
     the cores); cells_per_device: GPU cells that share one card (slot_env splits its memory), for cells
     too small to keep a card busy alone: one cell's compiling, host work and checkpoint writing leave
-    the card idle, and another cell's kernels fill it; devices: (platform, count) instead of asking JAX
+    the card idle, and another cell's kernels fill it. Workers share a persistent compilation cache,
+    `<out_dir>/.xla_cache` (JAX_COMPILATION_CACHE_DIR, unless set); devices: (platform, count) instead of asking JAX
     (`local_devices`); launch(cell, env, log_path) -> Popen-like with poll/terminate/wait (a test may
     replace the worker).
     """
@@ -870,6 +871,9 @@ def run_per_device(spec_path: str | pathlib.Path, *, only: Sequence[str] = (), m
         waiting = waiting[:max_cells]
     log_dir = pathlib.Path(spec.out_dir) / "logs"
     log_dir.mkdir(parents=True, exist_ok=True)
+    # one persistent XLA cache for the workers (unless the caller set one): a cell resumed in the next
+    # 10-minute call, and cells of one method and task, compile their programs once
+    compile_cache = pathlib.Path(spec.out_dir).resolve() / ".xla_cache"
     _log(f"grid {spec.name}: {len(waiting)} cell(s) to run on {slots} {platform} worker(s)")
     free, running = list(range(slots)), {}
     finished: list[str] = []
@@ -903,7 +907,9 @@ def run_per_device(spec_path: str | pathlib.Path, *, only: Sequence[str] = (), m
                 free.remove(slot)
                 waiting.remove(cell)
                 log_path = log_dir / f"{cell.id}.log"
-                running[slot] = (cell, launch(cell, slot_env(platform, slot, per_card=share, cards=count), log_path),
+                env = slot_env(platform, slot, per_card=share, cards=count)
+                env.setdefault("JAX_COMPILATION_CACHE_DIR", str(compile_cache))
+                running[slot] = (cell, launch(cell, env, log_path),
                                  time.monotonic(), log_path)
                 _log(f"grid {spec.name}: {cell.id} started on slot {slot} ({platform}), log {log_path}")
             if waiting and not running:

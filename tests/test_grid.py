@@ -211,7 +211,8 @@ _FAKE_WORKER = """
 import json, os, sys, time
 t0 = time.time(); time.sleep(float(sys.argv[2]))
 json.dump({"cell": sys.argv[1], "start": t0, "end": time.time(), "slot": os.environ["SECD_GRID_SLOT"],
-           "cuda": os.environ.get("CUDA_VISIBLE_DEVICES"), "mem": os.environ.get("XLA_PYTHON_CLIENT_MEM_FRACTION")},
+           "cuda": os.environ.get("CUDA_VISIBLE_DEVICES"), "mem": os.environ.get("XLA_PYTHON_CLIENT_MEM_FRACTION"),
+           "cache": os.environ.get("JAX_COMPILATION_CACHE_DIR")},
           open(sys.argv[3], "w"))
 sys.exit(int(sys.argv[4]))
 """
@@ -246,6 +247,8 @@ def test_per_device_runs_independent_cells_side_by_side_and_a_student_after_its_
     assert teacher["start"] < other["end"] and other["start"] < teacher["end"]
     assert {teacher["cuda"], other["cuda"]} == {"0", "1"}
     assert student["start"] >= teacher["end"]  # it reads the teacher's best.npz
+    # one persistent compilation cache for all workers: a resumed cell does not compile again
+    assert {r["cache"] for r in rec.values()} == {str((tmp_path / "g" / ".xla_cache").resolve())}
     assert (tmp_path / "g" / "logs" / f"{ids['onedp-s']}.log").exists()
 
 
