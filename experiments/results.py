@@ -161,6 +161,12 @@ def _settings_text(cell: dict) -> str:
     episodes = (cell.get("data") or {}).get("episodes")
     if episodes is not None:
         parts.append(f"{episodes} demos")
+    ev = cell.get("eval") or {}
+    if ev.get("condition"):  # a grid's evaluation-only condition over the cell's best.npz
+        latency = ev.get("latency") or {}
+        parts.append(f"eval {ev['condition']}: delay {ev.get('inference_delay', 0)}"
+                     + (f" ({latency['latency_ms']:g} ms)" if latency.get("latency_ms") is not None else "")
+                     + "".join(f", {o}" for o in ev.get("env") or ()))
     return ", ".join(parts)
 
 

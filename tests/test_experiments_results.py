@@ -180,3 +180,17 @@ def test_a_swept_run_gives_one_cell_per_value_over_its_own_members(tmp_path):
     (run / "config.json").write_text(json.dumps(cfg))
     (one,) = results.cells_from_run(run, method="secd-D")
     assert one["seeds"] == 4 and "sweep_values" not in one
+
+
+def test_a_condition_row_says_which_condition_and_delay_it_was_evaluated_under():
+    """The README's rows of a grid condition (a cell's best.npz under the paper's latencies) had an
+    empty settings column, indistinguishable from a training row of the same method."""
+    per_seed = [{"best": 0.25, "final_five_mean": 0.25}]
+    cond = {"task": "conveyor_cup", "method": "dp-ddim16", "seeds": 1, "episodes": 1000, "steps": 5000, "per_seed": per_seed,
+            "eval": {"inference_delay": 6, "condition": "paper_robot", "latency": {"latency_ms": 252.0},
+                     "env": ["task.env.belt_speed=0.1"]}}
+    train = dict(cond, eval={"inference_delay": 0}, data={"episodes": 1000})
+    doc = {"name": "x", "device": "dev", "commit": "abc", "cells": [train, cond], "_path": "x.json"}
+    table = results.markdown_table([doc])
+    assert "| dp-ddim16 | 1000 demos | 0.250" in table
+    assert "| dp-ddim16 | eval paper_robot: delay 6 (252 ms), task.env.belt_speed=0.1 | 0.250" in table
