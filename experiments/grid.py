@@ -1036,7 +1036,8 @@ def _condition_cells(spec, cell, st, task, res, label, values, members) -> list[
             "task": task, "method": cell.method, "seeds": len(per), "episodes": int(per[0]["episodes"]),
             "steps": max(steps),
             "per_seed": [{"best": r["success_rate"], "best_step": st, "best_ci95": r["success_ci95"],
-                          "final_five_mean": r["success_rate"], "curve": [[st, r["success_rate"]]]}
+                          "final_five_mean": r["success_rate"], "curve": [[st, r["success_rate"]]],
+                          **({"best_clock_profile": r["clock_profile"]} if "clock_profile" in r else {})}
                          for r, st in zip(per, steps)],
             "best_mean": mean, "best_std": std, "final_five_mean": mean, "final_five_std": std,
             "eval": {**ev, "condition": cond.name, "overrides": list(cond.overrides), "env": doc["env"]},
@@ -1131,6 +1132,44 @@ def success_plot(cells: Sequence[Mapping[str, Any]], out_png: pathlib.Path) -> s
     return str(out_png)
 
 
+def clock_plot(cells: Sequence[Mapping[str, Any]], out_png: pathlib.Path) -> str | None:
+    """SECD's execution clock phi(u), one panel per task: for each cell whose policy has a clock, the
+    median clock over the chunks of its best evaluation (`stats.clock_profile`), averaged over seeds,
+    with the seeds' mean 10-90% band; the uniform clock (variant B, a fixed rate) dashed. None when no
+    cell has a clock profile (no SECD C/D cell, or cells evaluated before profiles were recorded)."""
+    withclock = [c for c in cells if c["per_seed"] and all("best_clock_profile" in p for p in c["per_seed"])]
+    if not withclock:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks = list(dict.fromkeys(c["task"] for c in withclock))
+    fig, axes = plt.subplots(1, len(tasks), figsize=(4.2 * len(tasks), 3.8), dpi=120, squeeze=False)
+    colours = plt.get_cmap("tab10")
+    for ax, task in zip(axes[0], tasks):
+        mine = [c for c in withclock if c["task"] == task]
+        for i, c in enumerate(mine):
+            prof = [p["best_clock_profile"] for p in c["per_seed"]]
+            med, lo, hi = (np.mean([q[k] for q in prof], axis=0) for k in ("median", "q10", "q90"))
+            u = np.linspace(0, 1, len(med))
+            cond = c["grid"]["condition"]
+            label = c["grid"]["cell"] + ("" if cond == "train" else f" ({cond})")
+            ax.plot(u, med, color=colours(i % 10), lw=1.5, label=f"{label}, {sum(q['chunks'] for q in prof)} chunks")
+            ax.fill_between(u, lo, hi, color=colours(i % 10), alpha=0.15, lw=0)
+        ax.plot([0, 1], [0, 1], "k--", lw=0.8, label="uniform clock")
+        ax.set_xlabel("u = h / (H - 1)", fontsize=8)
+        ax.set_ylabel("phi(u): median over chunks, 10-90% band", fontsize=8)
+        ax.set_title(f"{task}: execution clock at the best evaluation", fontsize=9)
+        ax.legend(fontsize=6, loc="upper left")
+    fig.tight_layout()
+    out_png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out_png)
+    plt.close(fig)
+    return str(out_png)
+
+
 def report(spec: GridSpec, *, out_dir: str | pathlib.Path | None = None, results_path: str | pathlib.Path | None = None,
            device: str | None = None) -> dict[str, Any]:
     """Tables (markdown, CSV), plots and the results file of the finished cells; returns the paths and the
@@ -1152,12 +1191,13 @@ def report(spec: GridSpec, *, out_dir: str | pathlib.Path | None = None, results
     _io.atomic_write_text(md, markdown(rows, f"grid {spec.name} ({device or ', '.join(devices)})"))
     _io.atomic_write_text(csv_path, to_csv(rows))
     plot = success_plot(cells, out / f"{spec.name}_success.png")
+    clock_png = clock_plot(cells, out / f"{spec.name}_clock.png")
     run_dirs = [c.run_dir for c in spec.cells() if not c.teacher_only and c.id in {x["grid"].get("cell_id", x["grid"]["cell"]) for x in cells}]
     curves = diagnose.learning_curves(run_dirs, out / f"{spec.name}_curves.png")
     results_path = pathlib.Path(results_path) if results_path else spec.results_path
     notes = f"written by `secd grid report` from {spec.out_dir}; cells ran at commit(s) {', '.join(commits)}"
     doc = results_lib.write(results_path, spec.name, device or " / ".join(devices), ", ".join(commits), cells, notes)
-    return {"markdown": str(md), "csv": str(csv_path), "success_png": plot, "curves_png": curves["png"],
+    return {"markdown": str(md), "csv": str(csv_path), "success_png": plot, "clock_png": clock_png, "curves_png": curves["png"],
             "results": str(results_path), "doc": doc}
 
 
@@ -1212,8 +1252,9 @@ def main(argv: list[str] | None = None) -> int:
     else:
         out = report(spec, out_dir=a.out, results_path=a.results, device=a.device)
         print(pathlib.Path(out["markdown"]).read_text())
-        for k in ("markdown", "csv", "success_png", "curves_png", "results"):
-            print(f"{k}: {out[k]}")
+        for k in ("markdown", "csv", "success_png", "clock_png", "curves_png", "results"):
+            if out[k] is not None:
+                print(f"{k}: {out[k]}")
     return 0
 
 

@@ -101,6 +101,8 @@ def cell_from_run(run_dir: str | pathlib.Path, *, task: str | None = None, metho
             "best_ci95": evals[best_i]["success_ci95"],
             "final_five_mean": report[next(k for k in report if k.startswith("final"))],
             "curve": curve,
+            # methods with a clock: phi(u) at the best evaluation (stats.clock_profile)
+            **({"best_clock_profile": evals[best_i]["clock_profile"]} if "clock_profile" in evals[best_i] else {}),
         })
     across = stats.seeds_report([{"best": p["best"]} for p in per_seed])["best"]
     ev = cfg["eval"]

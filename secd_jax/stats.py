@@ -64,6 +64,10 @@ def summarize(results: Mapping[str, Any]) -> dict[str, Any]:
         "mean_length_success": float(r["length"][r["success"]].mean()) if k else None,
         "policy_calls_mean": float(r["policy_calls"].mean()),
     }
+    if "phi" in r and r["phi"].ndim == 3:  # methods with an execution clock
+        profile = clock_profile(r["phi"], r["policy_calls"])
+        if profile is not None:
+            out["clock_profile"] = profile
     if "diverged" in r:  # episodes that ended on a non-finite observation: the simulation blew up
         out["diverged_episodes"] = int(r["diverged"].astype(bool).sum())
     if "delivered" in r and "active" in r:
@@ -101,6 +105,28 @@ def _cups(out: dict, prefix: str, delivered) -> None:
     out[f"{prefix}cups_delivered_rate"] = k / n if n else float("nan")
     if n:
         out[f"{prefix}cups_delivered_ci95"] = list(wilson_interval(k, n))
+
+
+def clock_profile(phi: Any, policy_calls: Any, decimals: int = 4) -> dict[str, Any] | None:
+    """The predicted execution clock over an evaluation: per horizon index h, the 10th, 50th and 90th
+    percentile and the mean of phi_h over every chunk planned while its episode was live.
+
+    phi [E, C, H]: the clock of each of an episode's C chunk slots (slots after its end are computed
+    but never executed); policy_calls [E]: the chunks it planned while live (its first slots). Also
+    `max_from_uniform`: the median clock's largest distance from the uniform clock h / (H - 1), the
+    one number that says how far from a fixed rate the policy executes. None when no chunk was live."""
+    phi = np.asarray(phi, np.float64)
+    calls = np.asarray(policy_calls)
+    live = np.arange(phi.shape[1])[None, :] < calls[:, None]  # [E, C]
+    chunks = phi[live]  # [N, H]
+    chunks = chunks[np.isfinite(chunks).all(axis=-1)]
+    if not len(chunks):
+        return None
+    q10, q50, q90 = np.quantile(chunks, [0.1, 0.5, 0.9], axis=0)
+    uniform = np.arange(phi.shape[-1]) / (phi.shape[-1] - 1)
+    rnd = lambda a: np.round(a, decimals).tolist()
+    return {"chunks": int(len(chunks)), "q10": rnd(q10), "median": rnd(q50), "q90": rnd(q90),
+            "mean": rnd(chunks.mean(axis=0)), "max_from_uniform": round(float(np.abs(q50 - uniform).max()), decimals)}
 
 
 def training_report(history: list[dict[str, Any]], last_k: int = 5) -> dict[str, Any]:

@@ -194,3 +194,16 @@ def test_a_condition_row_says_which_condition_and_delay_it_was_evaluated_under()
     table = results.markdown_table([doc])
     assert "| dp-ddim16 | 1000 demos | 0.250" in table
     assert "| dp-ddim16 | eval paper_robot: delay 6 (252 ms), task.env.belt_speed=0.1 | 0.250" in table
+
+
+def test_a_cell_carries_the_clock_profile_of_each_seeds_best_evaluation(tmp_path):
+    run = _fake_run(tmp_path, [[0.2, 0.9, 0.7]])
+    rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    for r in rows:
+        if r["kind"] == "eval":
+            r["per_seed"][0]["clock_profile"] = {"median": [0.0, r["step"] / 1000, 1.0], "chunks": 3}
+    (run / "metrics.jsonl").write_text("\n".join(json.dumps(r) for r in rows) + "\n")
+    cell = results.cell_from_run(run, method="secd-D")
+    assert cell["per_seed"][0]["best_clock_profile"]["median"] == [0.0, 0.2, 1.0]  # step 200's, the best
+    (tmp_path / "b").mkdir()
+    assert "best_clock_profile" not in results.cell_from_run(_fake_run(tmp_path / "b", [[0.5, 0.5, 0.5]]))["per_seed"][0]

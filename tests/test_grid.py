@@ -601,3 +601,14 @@ def cli_status(path) -> bool:
     from secd_jax import cli
 
     return cli.main(["grid", "status", str(path)]) == 0
+
+
+def test_the_report_plots_the_clock_of_the_cells_that_have_one(tmp_path):
+    prof = {"median": [0.0, 0.6, 1.0], "q10": [0.0, 0.5, 1.0], "q90": [0.0, 0.7, 1.0], "chunks": 40}
+    clocked = {"task": "conveyor_cup", "method": "secd-D", "grid": {"cell": "conveyor_cup__secd-D", "condition": "train"},
+               "per_seed": [{"best": 0.9, "best_clock_profile": prof}] * 2}
+    plain = {"task": "conveyor_cup", "method": "dp-ddim16", "grid": {"cell": "conveyor_cup__dp", "condition": "train"},
+             "per_seed": [{"best": 0.6}]}
+    assert grid.clock_plot([plain], tmp_path / "none.png") is None and not (tmp_path / "none.png").exists()
+    out = grid.clock_plot([plain, clocked], tmp_path / "clock.png")
+    assert out == str(tmp_path / "clock.png") and (tmp_path / "clock.png").stat().st_size > 1000

@@ -51,3 +51,26 @@ def test_summaries_and_reports():
     assert rep["best"] == 0.7 and math.isclose(rep["final5_mean"], (0.4 + 0.6 + 0.7 + 0.2 + 0.3) / 5)
     across = stats.seeds_report([{"best": 0.5, "final5_mean": 0.4}, {"best": 0.7, "final5_mean": 0.6}])
     assert math.isclose(across["best"]["mean"], 0.6) and across["best"]["std"] > 0
+
+
+def test_clock_profile_reads_only_the_chunks_that_ran_and_measures_the_distance_from_uniform():
+    """phi [E, C, H] holds a clock for every chunk slot of the scan, also after an episode ended; those
+    slots (here 9.0, and a NaN) must not enter the profile."""
+    h = 5
+    uniform = np.arange(h) / (h - 1)
+    fast = np.sqrt(uniform)  # an execution that front-loads the chunk: phi(0.25) = 0.5
+    phi = np.full((2, 3, h), 9.0)
+    phi[0, :2] = fast  # episode 0 planned 2 chunks
+    phi[1, 0] = uniform  # episode 1 planned 1
+    phi[1, 1, 0] = np.nan
+    prof = stats.clock_profile(phi, np.array([2, 1]))
+    assert prof["chunks"] == 3
+    np.testing.assert_allclose(prof["median"], np.round(fast, 4), atol=1e-4)  # 2 of the 3 chunks
+    np.testing.assert_allclose(prof["mean"], np.round((2 * fast + uniform) / 3, 4), atol=1e-4)
+    assert prof["q10"][1] < prof["median"][1] and prof["q90"][1] == pytest.approx(fast[1], abs=1e-4)
+    assert prof["max_from_uniform"] == pytest.approx(np.abs(fast - uniform).max(), abs=1e-4)
+    assert stats.clock_profile(phi, np.array([0, 0])) is None
+    # summarize records it for a method with a clock and not otherwise
+    res = {"success": np.array([True, False]), "length": np.array([10, 5]), "policy_calls": np.array([2, 1])}
+    assert "clock_profile" not in stats.summarize(res)
+    assert stats.summarize(dict(res, phi=phi))["clock_profile"] == prof
