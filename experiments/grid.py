@@ -62,8 +62,10 @@ import json
 import os
 import pathlib
 import re
+import signal
 import subprocess
 import sys
+import threading
 import time
 from typing import Any, Mapping, Sequence
 
@@ -666,7 +668,7 @@ def run(spec: GridSpec, *, only: Sequence[str] = (), max_cells: int | None = Non
     (each cell data-parallel over every device, `train.devices=auto`; see secd_jax.parallel).
     keep_checkpoints: what a finished cell keeps on disk (`prune_checkpoints`).
     """
-    from secd_jax import _io, experiment
+    from secd_jax import _io, experiment, progress
     from experiments.results import git_commit
 
     runner = runner or experiment.run
@@ -700,11 +702,16 @@ def run(spec: GridSpec, *, only: Sequence[str] = (), max_cells: int | None = Non
             if placement == "shard":
                 cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, devices="auto"))
             _ensure_shared_demos(spec, cfg)
-            runner(cfg)
             record = {"grid": spec.name, "cell": cell.id, "task": cell.task, "method": cell.method,
                       "preset": cell.preset or spec.preset,
                       "coords": dict(cell.coords), "overrides": list(cell.overrides), "teacher": cell.teacher,
                       "teacher_only": cell.teacher_only, "commit": git_commit(), **_device()}
+            try:
+                runner(cfg)
+            except progress.Interrupted as exc:
+                if exc.finished:  # stopped in its last iteration: trained, its conditions wait for the next run
+                    _io.atomic_write_text(pathlib.Path(cell.run_dir) / "grid.json", json.dumps(record, indent=1) + "\n")
+                raise
             _io.atomic_write_text(pathlib.Path(cell.run_dir) / "grid.json", json.dumps(record, indent=1) + "\n")
         for cond in spec.conditions(cell):
             if _condition_done(cell, cond):
@@ -877,6 +884,12 @@ def run_per_device(spec_path: str | pathlib.Path, *, only: Sequence[str] = (), m
     _log(f"grid {spec.name}: {len(waiting)} cell(s) to run on {slots} {platform} worker(s)")
     free, running = list(range(slots)), {}
     finished: list[str] = []
+    # SIGTERM (a plain `timeout`, `kill`) stops the parent as Ctrl-C does, so that it passes the stop
+    # on to its workers and waits for their checkpoints instead of dying and orphaning them
+    main_thread = threading.current_thread() is threading.main_thread()
+    previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)} if main_thread else {}
+    if previous and previous[signal.SIGTERM] is not signal.SIG_IGN:
+        signal.signal(signal.SIGTERM, signal.default_int_handler)
     try:
         while waiting or running:
             for slot, (cell, proc, t0, log_path) in list(running.items()):
@@ -917,17 +930,24 @@ def run_per_device(spec_path: str | pathlib.Path, *, only: Sequence[str] = (), m
             if running:
                 time.sleep(poll_s)
     except BaseException:
+        if main_thread:  # the same stop arriving again (a process group's SIGINT, then SIGTERM) must not
+            for sig in (signal.SIGINT, signal.SIGTERM):  # cut the shutdown short
+                signal.signal(sig, signal.SIG_IGN)
         if running:
             _log(f"grid {spec.name}: stopping {[c.id for c, *_ in running.values()]}: each checkpoints the "
                  f"iteration in flight and exits (up to {STOP_GRACE_S:.0f} s); the next run resumes them")
         for cell, proc, _, _ in running.values():
             proc.terminate()  # SIGTERM: the worker's StopOnSignal checkpoints, and the cell resumes from there
+        deadline = time.monotonic() + STOP_GRACE_S  # one grace for all workers, not one each
         for cell, proc, _, _ in running.values():
             try:
-                proc.wait(timeout=STOP_GRACE_S)
+                proc.wait(timeout=max(0.0, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
                 proc.kill()
         raise
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, signal.SIG_DFL if handler is None else handler)
     return finished, failed
 
 

@@ -166,9 +166,10 @@ def _settings_text(cell: dict) -> str:
     ev = cell.get("eval") or {}
     if ev.get("condition"):  # a grid's evaluation-only condition over the cell's best.npz
         latency = ev.get("latency") or {}
+        shown = ("eval.latency_model=", "eval.latency_ms=", "eval.inference_delay=")  # the delay says them
         parts.append(f"eval {ev['condition']}: delay {ev.get('inference_delay', 0)}"
                      + (f" ({latency['latency_ms']:g} ms)" if latency.get("latency_ms") is not None else "")
-                     + "".join(f", {o}" for o in ev.get("env") or ()))
+                     + "".join(f", {o}" for o in ev.get("overrides") or () if not o.startswith(shown)))
     return ", ".join(parts)
 
 

@@ -33,6 +33,8 @@ def commit(tmp: str | os.PathLike, path: str | os.PathLike) -> None:
 def atomic_write_bytes(path: str | os.PathLike, write: Callable) -> None:
     """`write(fh)` into a binary file handle, then `commit` it to `path`."""
     tmp = temp_path(path)
+    if os.path.lexists(tmp):  # a killed writer's leftover, maybe a hard link to a finished file: never write through it
+        os.remove(tmp)
     try:
         with open(tmp, "wb") as fh:
             write(fh)

@@ -104,6 +104,9 @@ def _share(src: pathlib.Path, dst: pathlib.Path) -> None:
     and pruning `src` leaves `dst` whole), else a byte copy. A full-size 3-seed checkpoint is ~3 GB, and
     the copy used to double it for every run whose newest checkpoint is its best."""
     tmp = _io.temp_path(dst)
+    # a writer killed between link and rename leaves tmp as a LINK to an older checkpoint; copying
+    # into it would write through that link (a later process may reuse the pid), so it goes first
+    tmp.unlink(missing_ok=True)
     try:
         try:
             os.link(src, tmp)

@@ -563,7 +563,8 @@ def run(cfg: config_lib.ExperimentConfig) -> dict[str, Any]:
                                           config=cfg_dict, normalizers={"obs": obs_norm, "action": action_norm},
                                           evaluator=evaluator, values=None if swept is None else sweep_values(cfg, swept))
                     if main else None)
-    stop = progress.StopOnSignal(checkpointer, log=log)
+    stop = progress.StopOnSignal(checkpointer, log=log,  # several processes stop at the same iteration
+                                 agree=parallel.any_process if jax.process_count() > 1 else None)
     callback = progress.compose(
         tcfg.steps_per_iter, tcfg.steps,
         metrics_log,
@@ -615,4 +616,6 @@ def run(cfg: config_lib.ExperimentConfig) -> dict[str, Any]:
                 log(f"videos skipped: {out['video_error']}")
                 render_videos = False  # no GL backend: the other values get their clock plots alone
     _io.atomic_write_text(run_dir / "results.json", json.dumps(results, indent=1, default=float) + "\n")
+    if stop.requested:  # it came during the last iteration: the run finished, but the caller was asked to stop
+        raise progress.Interrupted(results["steps"], stop.requested, finished=True)
     return results

@@ -90,6 +90,26 @@ def barrier(timeout_s: float = 1800.0) -> None:
     distributed.global_state.client.wait_at_barrier(f"secd_parallel_{_barriers[0]}", int(timeout_s * 1000))
 
 
+_stop_votes = [0]
+
+
+def any_process(flag: bool, timeout_s: float = 1800.0) -> bool:
+    """True when `flag` is true in ANY process (each process calls it at the same point of the loop):
+    the training loop's stop vote (`progress.StopOnSignal`), so that all processes stop at the same
+    iteration. Through the distributed runtime's key-value store, not a device collective: process 0
+    may arrive minutes late (writing a checkpoint) and a CPU collective gives a peer 30 s."""
+    if jax.process_count() == 1:
+        return bool(flag)
+    from jax._src import distributed
+
+    client = distributed.global_state.client
+    _stop_votes[0] += 1
+    key = f"secd_stop_{_stop_votes[0]}"
+    client.key_value_set(f"{key}_{jax.process_index()}", "1" if flag else "0")
+    return any(client.blocking_key_value_get(f"{key}_{p}", int(timeout_s * 1000)) == "1"
+               for p in range(jax.process_count()))
+
+
 def resolve_devices(devices: int | str) -> int:
     """`train.devices` -> a device count: 'auto' = every device (of every process); an int must be that
     many or fewer (all of them when there are several processes)."""

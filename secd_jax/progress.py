@@ -18,8 +18,10 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import pathlib
 import signal
+import sys
 import threading
 import time
 from typing import Any, Callable, Sequence
@@ -38,12 +40,14 @@ class TrainingDiverged(RuntimeError):
 
 
 class Interrupted(KeyboardInterrupt):
-    """Training stopped on a signal after checkpointing its last finished iteration (`StopOnSignal`);
-    `run.resume=true` continues from `step`."""
+    """Training stopped on a signal (`StopOnSignal`) at `step`: checkpointed there by the writing process
+    (`run.resume=true` continues), or, with finished=True, after the run's last step and its results."""
 
-    def __init__(self, step: int, signal_name: str):
-        super().__init__(f"stopped on {signal_name} at step {step}, checkpointed; run.resume=true continues")
-        self.step, self.signal_name = step, signal_name
+    def __init__(self, step: int, signal_name: str, *, checkpointed: bool = True, finished: bool = False):
+        what = ("finished, results written" if finished else
+                "checkpointed; run.resume=true continues" if checkpointed else "the writing process checkpoints")
+        super().__init__(f"stopped on {signal_name} at step {step}, {what}")
+        self.step, self.signal_name, self.finished = step, signal_name, finished
 
 
 def compose(steps_per_iter: int, total_steps: int, *pieces: Piece) -> Callable[[int, Any, dict], None]:
@@ -230,15 +234,23 @@ class StopOnSignal:
     in flight runs to its end, with its evaluation if due); the piece then checkpoints that iteration
     (unless the Checkpointer just did) and raises `Interrupted`. A run cut off by `timeout -s INT` or
     a grid's worker stopping so loses nothing but the iteration in flight, not everything since the
-    last periodic checkpoint. A second signal more than `force_after_s` after the first raises
-    KeyboardInterrupt at once (an impatient Ctrl-C); one sooner is the same stop arriving twice (a
-    process group's SIGINT and then its parent's SIGTERM). Outside the main thread, or without a
-    checkpointer (not the writing process), it installs nothing / only raises."""
+    last periodic checkpoint. A stop that arrives during the last iteration is not lost: the run ends
+    normally and its caller reads `requested` (`experiment.run` writes its results, then raises).
+
+    A second signal more than `force_after_s` after the first raises KeyboardInterrupt at once (an
+    impatient Ctrl-C); one sooner is the same stop arriving twice (a process group's SIGINT and then
+    its parent's SIGTERM). Several processes (`agree`, e.g. `parallel.any_process`) decide together
+    every iteration, so that all stop at the same step: one that went on alone would wait forever in
+    the next step's collective. Outside the main thread nothing is installed; a signal the process
+    ignored (SIG_IGN, e.g. under nohup) stays ignored. Without a checkpointer (not the writing process)
+    it only raises. The handler writes its one line straight to stderr's descriptor: a print could
+    re-enter a blocked buffered write."""
 
     SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
-    def __init__(self, checkpointer: Checkpointer | None, *, log: Callable[[str], None], force_after_s: float = 5.0):
-        self.checkpointer, self.log, self.force_after_s = checkpointer, log, force_after_s
+    def __init__(self, checkpointer: Checkpointer | None, *, log: Callable[[str], None], force_after_s: float = 5.0,
+                 agree: Callable[[bool], bool] | None = None):
+        self.checkpointer, self.log, self.force_after_s, self.agree = checkpointer, log, force_after_s, agree
         self.requested: str | None = None
         self._first = 0.0
         self._previous: dict = {}
@@ -247,26 +259,39 @@ class StopOnSignal:
         name = signal.Signals(signum).name
         if self.requested is None:
             self.requested, self._first = name, time.monotonic()
-            self.log(f"{name}: stopping after the iteration in flight, with a checkpoint (again after "
-                     f"{self.force_after_s:.0f} s to stop at once)")
+            msg = (f"[secd {time.strftime('%H:%M:%S')}] {name}: stopping after the iteration in flight, with a "
+                   f"checkpoint (again after {self.force_after_s:.0f} s to stop at once)\n")
+            try:
+                os.write(sys.stderr.fileno(), msg.encode())
+            except (OSError, ValueError):
+                pass  # no stderr: the stop itself still happens
         elif time.monotonic() - self._first > self.force_after_s:
             raise KeyboardInterrupt(f"second {name}: stopped at once, after the last checkpoint")
 
     def __enter__(self) -> "StopOnSignal":
         if threading.current_thread() is threading.main_thread():
             for sig in self.SIGNALS:
+                if signal.getsignal(sig) is signal.SIG_IGN:
+                    continue
                 self._previous[sig] = signal.signal(sig, self._handle)
         return self
 
     def __exit__(self, *exc) -> None:
         for sig, handler in self._previous.items():
-            signal.signal(sig, handler)
+            signal.signal(sig, signal.SIG_DFL if handler is None else handler)  # None: set from C code
         self._previous.clear()
 
     def __call__(self, iteration: int, step: int, state, metrics: dict, last: bool) -> None:
-        if self.requested is None or last:
+        if last:
+            return  # the run ends here anyway; `requested` tells the caller
+        stop = self.requested is not None
+        if self.agree is not None:
+            stop = self.agree(stop)
+        if not stop:
             return
-        if self.checkpointer is not None and self.checkpointer.saved_step != step:
-            self.checkpointer.save(step, state)
-        self.log(f"{self.requested}: checkpointed step {step}; run.resume=true continues from it")
-        raise Interrupted(step, self.requested)
+        name = self.requested or "a stop of another process"
+        if self.checkpointer is not None:
+            if self.checkpointer.saved_step != step:
+                self.checkpointer.save(step, state)
+            self.log(f"{name}: checkpointed step {step}; run.resume=true continues from it")
+        raise Interrupted(step, name, checkpointed=self.checkpointer is not None)

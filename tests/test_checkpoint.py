@@ -148,8 +148,14 @@ def test_best_shares_the_checkpoints_bytes_on_disk_and_outlives_its_pruning(tmp_
     def no_links(src, dst):
         raise OSError("no hard links on this file system")
 
+    # a writer killed between link and rename left its temporary name as a link to ckpt 2; the next
+    # save with the same pid must not copy through it into ckpt 2
+    os.link(tmp_path / "ckpt_00000002.npz", tmp_path / f".best.npz.tmp-{os.getpid()}")
+    os.link(tmp_path / "ckpt_00000002.npz", tmp_path / "witness")  # ckpt 2's bytes, after its pruning too
     monkeypatch.setattr(checkpoint.os, "link", no_links)
     checkpoint.save(tmp_path, 3, {"w": np.full(4, 3.0)}, config={}, keep_last=1, is_best=True)
     assert os.stat(best).st_ino != os.stat(tmp_path / "ckpt_00000003.npz").st_ino
     np.testing.assert_array_equal(checkpoint.load(best)[0]["w"], np.full(4, 3.0))
     assert not list(tmp_path.glob(".*.tmp-*"))
+    with np.load(tmp_path / "witness") as z:
+        np.testing.assert_array_equal(z["w"], np.zeros(4))  # not overwritten with step 3's arrays

@@ -188,7 +188,8 @@ def test_a_condition_row_says_which_condition_and_delay_it_was_evaluated_under()
     per_seed = [{"best": 0.25, "final_five_mean": 0.25}]
     cond = {"task": "conveyor_cup", "method": "dp-ddim16", "seeds": 1, "episodes": 1000, "steps": 5000, "per_seed": per_seed,
             "eval": {"inference_delay": 6, "condition": "paper_robot", "latency": {"latency_ms": 252.0},
-                     "env": ["task.env.belt_speed=0.1"]}}
+                     "overrides": ["eval.latency_model=paper_robot", "task.env.belt_speed=0.1"],
+                     "env": [["belt_speed", 0.1], ["gap_min", 0.3]]}}  # the cell's whole env: not repeated
     train = dict(cond, eval={"inference_delay": 0}, data={"episodes": 1000})
     doc = {"name": "x", "device": "dev", "commit": "abc", "cells": [train, cond], "_path": "x.json"}
     table = results.markdown_table([doc])

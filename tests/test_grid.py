@@ -234,7 +234,8 @@ def _records(tmp_path):
     return {r["cell"]: r for r in (json.loads(p.read_text()) for p in tmp_path.glob("*.rec"))}
 
 
-def test_per_device_runs_independent_cells_side_by_side_and_a_student_after_its_teacher(tmp_path):
+def test_per_device_runs_independent_cells_side_by_side_and_a_student_after_its_teacher(tmp_path, monkeypatch):
+    monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR", raising=False)
     path = tmp_path / "g.json"
     path.write_text(json.dumps(_spec(axes={"method": ["onedp-s", "dp-ddim16", "secd-D"]}, out_dir=str(tmp_path / "g"))))
     spec = grid.load_spec(path)
@@ -566,6 +567,8 @@ def test_a_finished_cell_keeps_the_checkpoints_asked_for_and_always_its_best(tmp
     assert sorted(p.stem for p in run_dir.glob("ckpt_*.npz")) == left
     np.testing.assert_array_equal(checkpoint.load(run_dir / "best.npz")[0]["w"], np.full(1000, 2.0))
     assert grid.cell_state(spec, cell)["state"] == "done" and (run_dir / "ckpt_00000002.json").exists()
+    if keep != "best":  # the newest checkpoint stays, so a longer run of the cell could resume from it
+        assert checkpoint.latest(run_dir).stem == "ckpt_00000004"
     # what pruning the rest frees: ckpt 4's bytes; ckpt 2 is best.npz's hard link and frees nothing
     unique = (run_dir / "ckpt_00000004.npz").stat().st_size if left else 0
     assert grid.prune_checkpoints(cell, "best") == unique and (unique > 8000 or not left)
@@ -612,3 +615,64 @@ def test_the_report_plots_the_clock_of_the_cells_that_have_one(tmp_path):
     assert grid.clock_plot([plain], tmp_path / "none.png") is None and not (tmp_path / "none.png").exists()
     out = grid.clock_plot([plain, clocked], tmp_path / "clock.png")
     assert out == str(tmp_path / "clock.png") and (tmp_path / "clock.png").stat().st_size > 1000
+
+
+_TRAPPING_WORKER = """
+import json, signal, sys, time
+done = []
+signal.signal(signal.SIGTERM, lambda *a: done.append(time.time()))
+t0 = time.time()
+while not done and time.time() - t0 < 30:
+    time.sleep(0.02)
+time.sleep(0.5)  # its checkpoint
+json.dump({"cell": sys.argv[1], "stopped": bool(done)}, open(sys.argv[2], "w"))
+sys.exit(1)
+"""
+
+
+def test_a_sigterm_to_the_grid_parent_stops_its_workers_and_waits_for_them(tmp_path):
+    """The parent used to die on SIGTERM (a plain `timeout`, `kill`) and orphan its workers; now it
+    passes the stop on and waits for each worker's checkpoint, once, within one grace period."""
+    import signal
+    import subprocess
+    import sys
+    import threading
+
+    path = tmp_path / "g.json"
+    path.write_text(json.dumps(_spec(axes={"method": ["secd-D", "mp1"]}, eval={}, out_dir=str(tmp_path / "g"))))
+
+    def launch(cell, env, log_path):
+        return subprocess.Popen([sys.executable, "-c", _TRAPPING_WORKER, cell.id, str(tmp_path / f"{cell.id}.rec")],
+                                env=env, stdout=open(log_path, "ab"), stderr=subprocess.STDOUT)
+
+    timer = threading.Timer(1.5, lambda: os.kill(os.getpid(), signal.SIGTERM))
+    timer.start()
+    before = signal.getsignal(signal.SIGTERM)
+    with pytest.raises(KeyboardInterrupt):
+        grid.run_per_device(path, devices=("cpu", 1), workers=2, launch=launch, poll_s=0.05)
+    timer.join()
+    recs = [json.loads(p.read_text()) for p in tmp_path.glob("*.rec")]
+    assert len(recs) == 2 and all(r["stopped"] for r in recs)  # both got the stop and finished their write
+    assert signal.getsignal(signal.SIGTERM) is before and signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+def test_a_cell_stopped_in_its_last_iteration_is_recorded_as_trained(tmp_path):
+    """A stop during a cell's last iteration lets it finish and write results.json; the grid then stops
+    (it used to go on to the conditions and the next cell). The cell keeps its grid record, and the next
+    run only evaluates its conditions."""
+    from secd_jax import progress
+
+    spec = grid.GridSpec.from_dict(_spec(axes={"method": ["secd-D", "mp1"]}, eval={}, out_dir=str(tmp_path)))
+    first, second = spec.cells()
+    ran = []
+
+    def runner(cfg):
+        ran.append(cfg.run.out_dir)
+        pathlib.Path(cfg.run.out_dir).mkdir(parents=True, exist_ok=True)
+        (pathlib.Path(cfg.run.out_dir) / "results.json").write_text(json.dumps({"steps": cfg.train.steps}))
+        raise progress.Interrupted(cfg.train.steps, "SIGINT", finished=True)
+
+    with pytest.raises(progress.Interrupted, match="finished, results written"):
+        grid.run(spec, runner=runner)
+    assert ran == [first.run_dir] and (pathlib.Path(first.run_dir) / "grid.json").exists()
+    assert grid.cell_state(spec, first)["state"] == "done" and grid.cell_state(spec, second)["state"] == "pending"

@@ -157,7 +157,7 @@ def _stop_run(tmp_path, monkeypatch, *, signal_at: int, every: int, sig):
 
 
 @pytest.mark.parametrize("sig_name", ["SIGINT", "SIGTERM"])
-def test_a_signal_stops_after_the_iteration_in_flight_with_its_checkpoint(tmp_path, monkeypatch, sig_name):
+def test_a_signal_stops_after_the_iteration_in_flight_with_its_checkpoint(tmp_path, monkeypatch, capfd, sig_name):
     """Before StopOnSignal a SIGINT raised KeyboardInterrupt wherever it landed, and the run kept only
     its last periodic checkpoint (here step 0: none): a 10-minute GPU call cut by `timeout -s INT` lost
     everything since. Now the iteration in flight ends, is checkpointed, and Interrupted names its step."""
@@ -167,7 +167,9 @@ def test_a_signal_stops_after_the_iteration_in_flight_with_its_checkpoint(tmp_pa
     assert saved == [20]  # not due (every 100, not last): saved because of the stop
     assert isinstance(raised, progress.Interrupted) and isinstance(raised, KeyboardInterrupt)
     assert raised.step == 20 and raised.signal_name == sig_name
-    assert "stopping after the iteration in flight" in logged[0] and "checkpointed step 20" in logged[-1]
+    # the handler's line goes straight to stderr's descriptor (a print there could re-enter a blocked write)
+    assert f"{sig_name}: stopping after the iteration in flight" in capfd.readouterr().err
+    assert logged == [f"{sig_name}: checkpointed step 20; run.resume=true continues from it"]
     # the handlers are restored on leaving
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
 
@@ -183,17 +185,49 @@ def test_the_same_stop_twice_is_one_stop_but_a_late_second_signal_stops_at_once(
     import os
     import signal
 
-    stop = progress.StopOnSignal(None, log=lambda m: None, force_after_s=0.05)
+    clock = [100.0]
+    monkeypatch.setattr(progress.time, "monotonic", lambda: clock[0])
+    stop = progress.StopOnSignal(None, log=lambda m: None, force_after_s=5.0)
     with stop:
         os.kill(os.getpid(), signal.SIGINT)
+        clock[0] += 1.0
         os.kill(os.getpid(), signal.SIGTERM)  # a process group's SIGINT, then the grid parent's SIGTERM
         assert stop.requested == "SIGINT"
-        import time
-
-        time.sleep(0.1)
+        clock[0] += 5.0
         with pytest.raises(KeyboardInterrupt, match="stopped at once"):
             os.kill(os.getpid(), signal.SIGINT)
-            time.sleep(0.1)  # the handler runs between bytecodes
-    with pytest.raises(progress.Interrupted):  # no checkpointer (not the writing process): it only raises
+    with pytest.raises(progress.Interrupted, match="the writing process checkpoints"):  # no checkpointer: only raises
         stop(1, 10, None, {}, False)
-    stop(6, 60, None, {}, True)  # the last iteration finishes the run normally
+    stop(6, 60, None, {}, True)  # the last iteration ends the run normally; `requested` tells the caller
+
+
+def test_processes_stop_together_on_one_vote_and_ignored_signals_stay_ignored(tmp_path, monkeypatch):
+    """With several processes each stopped on its own signal: one that went on alone would wait forever
+    in the next collective. `agree` is their vote; a process that got no signal stops with the rest."""
+    import signal
+    import threading
+
+    votes = []
+    stop = progress.StopOnSignal(None, log=lambda m: None, agree=lambda mine: votes.append(mine) or True)
+    with pytest.raises(progress.Interrupted, match="another process"):
+        stop(1, 10, None, {}, False)
+    assert votes == [False]
+    quiet = progress.StopOnSignal(None, log=lambda m: None, agree=lambda mine: False)
+    quiet(1, 10, None, {}, False)  # nobody asked: it goes on
+    # under nohup (SIG_IGN) the stop does not take the signal over; off the main thread nothing is installed
+    previous = signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    try:
+        with progress.StopOnSignal(None, log=lambda m: None):
+            assert signal.getsignal(signal.SIGTERM) is signal.SIG_IGN
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    seen = []
+
+    def worker():
+        with progress.StopOnSignal(None, log=lambda m: None) as s:
+            seen.append(s._previous)
+
+    t = threading.Thread(target=worker)
+    t.start()
+    t.join()
+    assert seen == [{}]

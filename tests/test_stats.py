@@ -63,8 +63,10 @@ def test_clock_profile_reads_only_the_chunks_that_ran_and_measures_the_distance_
     phi[0, :2] = fast  # episode 0 planned 2 chunks
     phi[1, 0] = uniform  # episode 1 planned 1
     phi[1, 1, 0] = np.nan
+    phi[0, 2, 0] = np.nan  # a live chunk (episode 0 planned 3 below) whose clock is not finite is left out
     prof = stats.clock_profile(phi, np.array([2, 1]))
     assert prof["chunks"] == 3
+    assert stats.clock_profile(phi, np.array([3, 1]))["chunks"] == 3
     np.testing.assert_allclose(prof["median"], np.round(fast, 4), atol=1e-4)  # 2 of the 3 chunks
     np.testing.assert_allclose(prof["mean"], np.round((2 * fast + uniform) / 3, 4), atol=1e-4)
     assert prof["q10"][1] < prof["median"][1] and prof["q90"][1] == pytest.approx(fast[1], abs=1e-4)

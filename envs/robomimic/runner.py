@@ -44,6 +44,7 @@ import atexit
 import json
 import multiprocessing as mp
 import os
+import signal
 from typing import Any, Callable, Sequence
 
 import numpy as np
@@ -71,6 +72,9 @@ def _worker_main(conn, env_args_json: str, obs_keys: Sequence[str], n_envs: int,
     A command that raises sends ("error", message) instead of the results ("gl_error" when no GL
     context could be made for a frame) and the worker goes on.
     """
+    # a Ctrl-C / `timeout -s INT` reaches the whole process group: the parent's trainer stops after its
+    # iteration (progress.StopOnSignal), which may still be evaluating here; the parent ends the workers
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     render.default_gl()  # before robosuite imports mujoco: the backend is fixed at that import
     from envs.robomimic import suite
 
