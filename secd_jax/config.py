@@ -248,12 +248,19 @@ ROBOMIMIC_PRESETS = ("robomimic_lift", "robomimic_can", "robomimic_square", "rob
 
 # A preset's recipe for a method other than its own family: overrides applied by `from_preset` when the
 # preset is used with that family (`policy_name=...`), before the user's own overrides (which win).
-# cup_place + dp: DP trains slower than SECD on this data (0.26 / 0.61 / 0.76 / 0.85 at 2500 / 5000 /
-# 7500 / 10000 steps); 25000 steps reached 0.995 +- 0.001 on 3 seeds
-# (experiments/results/cup_place_3seeds_gpu_h200.json), evaluated and checkpointed every 2500 steps
-# (5 iterations of the preset's 500 steps: a user who changes train.steps_per_iter changes that period).
+# The diffusion families train slower than SECD on both tasks, so they get 25000 steps, evaluated and
+# checkpointed every 2500 (5 iterations of the presets' 500 steps: a user who changes
+# train.steps_per_iter changes that period):
+# - cup_place + dp: 0.26 / 0.61 / 0.76 / 0.85 at 2500 / 5000 / 7500 / 10000 steps, 0.995 +- 0.001 at
+#   25000 on 3 seeds (experiments/results/cup_place_3seeds_gpu_h200.json);
+# - conveyor_cup + dp: 0.12 and 0.61 at 2500 and 5000 (3 seeds, still rising like Cup Place's curve), and
+#   + edm (CP's teacher, the same kind of denoiser): 0.49 and 0.74 (experiments/results/diagnostics/
+#   conveyor_diffusion_5000_steps_gpu_h100.json). EDM follows DP's recipe on cup_place too (not measured
+#   there). The distilled students (onedp, cp) keep the presets' steps: their teachers did the long part.
+DIFFUSION_RECIPE = ("train.steps=25000", "run.eval_every=5", "run.checkpoint_every=5")
 PRESET_METHOD_RECIPES: dict[str, dict[str, tuple[str, ...]]] = {
-    "cup_place": {"dp": ("train.steps=25000", "run.eval_every=5", "run.checkpoint_every=5")},
+    "cup_place": {"dp": DIFFUSION_RECIPE, "edm": DIFFUSION_RECIPE},
+    "conveyor_cup": {"dp": DIFFUSION_RECIPE, "edm": DIFFUSION_RECIPE},
 }
 
 

@@ -151,6 +151,11 @@ def test_a_preset_gives_another_method_its_own_recipe_and_the_user_still_wins():
     assert config.from_preset("cup_place", ["policy_name=dp", "policy_name=secd"]).train.steps == 8000
     assert config.from_preset("cup_place", []) == config.preset("cup_place")
     assert config.from_preset("quickstart", ["policy_name=dp"]).train.steps == config.preset("quickstart").train.steps
-    assert config.from_preset("conveyor_cup", ["policy_name=dp"]).train.steps == 5000
+    # the conveyor's diffusion families too (DP 0.61 and EDM 0.74 at the SECD recipe's 5000, still rising)
+    for family in ("dp", "edm"):
+        for name in ("cup_place", "conveyor_cup"):
+            assert config.from_preset(name, [f"policy_name={family}"]).train.steps == 25000, (name, family)
+    assert config.from_preset("conveyor_cup", ["policy_name=flow"]).train.steps == 5000
+    assert config.from_preset("conveyor_cup", ["policy_name=cp"]).train.steps == 5000  # the teacher trained long
     with pytest.raises(ValueError, match="key=value"):
         config.from_preset("cup_place", ["policy_name"])

@@ -130,7 +130,8 @@ def test_an_axis_label_chooses_each_cells_preset():
     # the cup_place preset's own SECD recipe, and its DP recipe (PRESET_METHOD_RECIPES)
     assert cfgs["cup_place__secd-D"].policy.lambda_clock == want["cup_place"].policy.lambda_clock
     assert cfgs["cup_place__dp-ddim16"].train.steps == config_lib.from_preset("cup_place", ["policy_name=dp"]).train.steps
-    assert cfgs["cup_place__dp-ddim16"].train.steps != cfgs["conveyor_cup__dp-ddim16"].train.steps
+    assert cfgs["cup_place__secd-D"].train.steps != cfgs["conveyor_cup__secd-D"].train.steps  # 8000 / 5000
+    assert cfgs["conveyor_cup__dp-ddim16"].train.steps == config_lib.from_preset("conveyor_cup", ["policy_name=dp"]).train.steps
     # the implicit edm teacher of cp is built on its task's preset too
     teacher = cells[cells["cup_place__cp"].teacher]
     assert teacher.teacher_only and teacher.preset == "cup_place"
