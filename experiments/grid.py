@@ -427,6 +427,12 @@ def cell_config(spec: GridSpec, cell: Cell):
         digest = hashlib.sha1(json.dumps(key, sort_keys=True).encode()).hexdigest()[:10]
         path = shared_demos_dir(spec) / f"{cfg.task.name}-{digest}" / "demos.hdf5"
         cfg = dataclasses.replace(cfg, task=dataclasses.replace(cfg.task, demos=str(path)))
+    if cell.teacher_only:
+        # an implicit teacher is no table row: evaluated once, at its last step, its best.npz is its final
+        # state. Its periodic evaluations (ten of 3 x 1000 episodes at 19 NFE for a 25000-step EDM) would
+        # cost more GPU time than a student's whole training, and nobody reads them.
+        last = -(-cfg.train.steps // cfg.train.steps_per_iter)
+        cfg = dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, eval_every=last))
     return cfg
 
 

@@ -132,10 +132,16 @@ def test_an_axis_label_chooses_each_cells_preset():
     assert cfgs["cup_place__dp-ddim16"].train.steps == config_lib.from_preset("cup_place", ["policy_name=dp"]).train.steps
     assert cfgs["cup_place__secd-D"].train.steps != cfgs["conveyor_cup__secd-D"].train.steps  # 8000 / 5000
     assert cfgs["conveyor_cup__dp-ddim16"].train.steps == config_lib.from_preset("conveyor_cup", ["policy_name=dp"]).train.steps
-    # the implicit edm teacher of cp is built on its task's preset too
+    # the implicit edm teacher of cp is built on its task's preset too, with the diffusion recipe's steps
     teacher = cells[cells["cup_place__cp"].teacher]
     assert teacher.teacher_only and teacher.preset == "cup_place"
     assert cfgs[teacher.id].task.num_demos == want["cup_place"].task.num_demos
+    t_cfg = cfgs[teacher.id]
+    assert t_cfg.train.steps == config_lib.from_preset("cup_place", ["policy_name=edm"]).train.steps == 25000
+    # ... and it is evaluated once, at its last iteration (no table row reads its periodic evaluations),
+    # while a table cell keeps the spec's period
+    assert t_cfg.run.eval_every * t_cfg.train.steps_per_iter >= t_cfg.train.steps
+    assert cfgs["cup_place__dp-ddim16"].run.eval_every * cfgs["cup_place__dp-ddim16"].train.steps_per_iter == 2500
 
 
 def test_a_cell_with_two_presets_and_a_preset_in_base_are_refused():

@@ -41,7 +41,10 @@ def test_every_cell_and_condition_builds_and_is_sized_for_one_gpu_call(path):
             preset = cell.preset or spec.preset
             assert preset == cfg.task.name, cell.id
             assert cfg.train.steps == config_lib.from_preset(preset, [f"policy_name={cfg.policy_name}"]).train.steps
-        assert cfg.run.eval_every * cfg.train.steps_per_iter == 2500 == cfg.run.checkpoint_every * cfg.train.steps_per_iter
+        assert cfg.run.checkpoint_every * cfg.train.steps_per_iter == 2500
+        # evaluated every 2500 steps; an implicit teacher once, at its last step (grid.cell_config)
+        period = cfg.train.steps if cell.teacher_only else 2500
+        assert cfg.run.eval_every * cfg.train.steps_per_iter == period, cell.id
         for cond in spec.conditions(cell):
             ccfg = grid.condition_config(spec, cell, cond)
             assert ccfg.train == cfg.train and ccfg.policy == cfg.policy  # evaluation only
