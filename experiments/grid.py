@@ -1284,5 +1284,9 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-if __name__ == "__main__":
-    sys.exit(main())
+if __name__ == "__main__":  # a per-device worker (`python -m experiments.grid run SPEC --only CELL`)
+    try:
+        sys.exit(main())
+    except KeyboardInterrupt as exc:  # stopped with a checkpoint (progress.Interrupted): one line, not a traceback
+        print(f"secd grid: {exc or 'interrupted'}", file=sys.stderr)
+        sys.exit(130)

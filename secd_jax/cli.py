@@ -146,6 +146,12 @@ def main(argv: list[str] | None = None) -> int:
     argv = [a for a in argv if a != "--debug"]
     try:
         return _dispatch(argv)
+    except KeyboardInterrupt as exc:  # Ctrl-C, SIGTERM, `timeout -s INT`: training stopped with a checkpoint
+        if debug:
+            raise
+        name = argv[0] if argv else "secd"
+        print(f"secd {name}: {exc or 'interrupted'}", file=sys.stderr)
+        return 130  # the shell's code for a SIGINT stop
     except (ValueError, OSError, KeyError, RuntimeError, MemoryError) as exc:
         if debug:
             raise

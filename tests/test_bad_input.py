@@ -200,3 +200,19 @@ def test_a_batch_too_large_for_the_machine_is_refused_before_training(tmp_path, 
                         "--train.batch_size=50000000"], capsys)
     assert rc == 1 and "GiB" in err and "train.batch_size (now 50000000)" in err, err
     assert not list(out.glob("ckpt_*"))
+
+
+def test_a_stopped_training_exits_130_with_one_line_not_a_traceback(monkeypatch, capsys):
+    """`secd train` stopped by Ctrl-C / SIGTERM / `timeout -s INT` checkpoints and raises
+    progress.Interrupted; the CLI used to end in its traceback."""
+    from secd_jax import progress
+
+    def stopped(argv):
+        raise progress.Interrupted(1500, "SIGINT")
+
+    monkeypatch.setattr(cli, "cmd_train", stopped)
+    assert cli.main(["train"]) == 130
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["secd train: stopped on SIGINT at step 1500, checkpointed; run.resume=true continues"]
+    with pytest.raises(progress.Interrupted):
+        cli.main(["train", "--debug"])
