@@ -678,8 +678,7 @@ def run(spec: GridSpec, *, only: Sequence[str] = (), max_cells: int | None = Non
     from experiments.results import git_commit
 
     runner = runner or experiment.run
-    if keep_checkpoints not in KEEP_CHECKPOINTS:
-        raise ValueError(f"--keep-checkpoints must be one of {KEEP_CHECKPOINTS}; got {keep_checkpoints!r}")
+    _check_keep(keep_checkpoints)
     if placement not in ("sequential", "shard"):
         raise ValueError(f"placement {placement!r} is not run in this process: 'sequential' or 'shard' here, "
                          "'per-device' through run_per_device")
@@ -712,13 +711,16 @@ def run(spec: GridSpec, *, only: Sequence[str] = (), max_cells: int | None = Non
                       "preset": cell.preset or spec.preset,
                       "coords": dict(cell.coords), "overrides": list(cell.overrides), "teacher": cell.teacher,
                       "teacher_only": cell.teacher_only, "commit": git_commit(), **_device()}
+            stopped = None
             try:
                 runner(cfg)
             except progress.Interrupted as exc:
-                if exc.finished:  # stopped in its last iteration: trained, its conditions wait for the next run
-                    _io.atomic_write_text(pathlib.Path(cell.run_dir) / "grid.json", json.dumps(record, indent=1) + "\n")
-                raise
+                if not exc.finished:
+                    raise
+                stopped = exc  # stopped in its last iteration: trained, its conditions wait for the next run
             _io.atomic_write_text(pathlib.Path(cell.run_dir) / "grid.json", json.dumps(record, indent=1) + "\n")
+            if stopped is not None:
+                raise stopped
         for cond in spec.conditions(cell):
             if _condition_done(cell, cond):
                 continue
@@ -735,6 +737,11 @@ def run(spec: GridSpec, *, only: Sequence[str] = (), max_cells: int | None = Non
 KEEP_CHECKPOINTS = ("all", "last", "best")
 
 
+def _check_keep(keep: str) -> None:
+    if keep not in KEEP_CHECKPOINTS:
+        raise ValueError(f"--keep-checkpoints must be one of {KEEP_CHECKPOINTS}; got {keep!r}")
+
+
 def prune_checkpoints(cell: Cell, keep: str) -> int:
     """A finished cell's checkpoint files beyond what `keep` asks; returns the bytes freed.
 
@@ -743,8 +750,7 @@ def prune_checkpoints(cell: Cell, keep: str) -> int:
     (the cell can then be evaluated, not extended). A full-size 3-seed checkpoint is ~3 GB: a grid that
     keeps every file of every cell outgrows a 64 GB disk within a dozen cells. The checkpoints' .json
     metadata stays, and so does each best_value_<i>.npz of a swept cell."""
-    if keep not in KEEP_CHECKPOINTS:
-        raise ValueError(f"--keep-checkpoints must be one of {KEEP_CHECKPOINTS}; got {keep!r}")
+    _check_keep(keep)
     run_dir = pathlib.Path(cell.run_dir)
     ckpts = sorted(run_dir.glob("ckpt_*.npz"))
     doomed = [] if keep == "all" else ckpts[:-1] if keep == "last" else ckpts
@@ -866,8 +872,7 @@ def run_per_device(spec_path: str | pathlib.Path, *, only: Sequence[str] = (), m
     # slots go round the cards (slot % count); a card then holds ceil(slots / count) workers at most,
     # and each of them gets that share of its memory (fewer workers than cards x N: a larger share)
     share = -(-slots // count) if platform != "cpu" else 1
-    if keep_checkpoints not in KEEP_CHECKPOINTS:
-        raise ValueError(f"--keep-checkpoints must be one of {KEEP_CHECKPOINTS}; got {keep_checkpoints!r}")
+    _check_keep(keep_checkpoints)
     launch = launch or (lambda cell, env, log_path: _launch_worker(str(spec_path), cell, env, log_path, keep_checkpoints))
     waiting: list[Cell] = []
     failed: dict[str, str] = {}

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import os
 import pathlib
+import shutil
 from typing import Callable
 
 
@@ -30,17 +31,41 @@ def commit(tmp: str | os.PathLike, path: str | os.PathLike) -> None:
         os.close(dir_fd)
 
 
+def _fresh_temp(path: str | os.PathLike) -> pathlib.Path:
+    """`temp_path(path)` with a killed writer's leftover removed: it may be a hard link to a finished
+    file (`atomic_link_or_copy` killed before its rename, its pid now reused), and writing into it
+    would write through the link."""
+    tmp = temp_path(path)
+    if os.path.lexists(tmp):
+        os.remove(tmp)
+    return tmp
+
+
 def atomic_write_bytes(path: str | os.PathLike, write: Callable) -> None:
     """`write(fh)` into a binary file handle, then `commit` it to `path`."""
-    tmp = temp_path(path)
-    if os.path.lexists(tmp):  # a killed writer's leftover, maybe a hard link to a finished file: never write through it
-        os.remove(tmp)
+    tmp = _fresh_temp(path)
     try:
         with open(tmp, "wb") as fh:
             write(fh)
         commit(tmp, path)
     finally:
-        if os.path.exists(tmp):
+        if os.path.lexists(tmp):
+            os.remove(tmp)
+
+
+def atomic_link_or_copy(src: str | os.PathLike, dst: str | os.PathLike) -> None:
+    """`dst` becomes the finished file `src`, atomically: a hard link where the file system has them
+    (no second copy on disk; safe because files written here are never modified in place, and deleting
+    `src` later leaves `dst` whole), else a byte copy."""
+    tmp = _fresh_temp(dst)
+    try:
+        try:
+            os.link(src, tmp)
+        except OSError:  # no hard links here (some network / FAT file systems)
+            shutil.copyfile(src, tmp)
+        commit(tmp, dst)
+    finally:
+        if os.path.lexists(tmp):
             os.remove(tmp)
 
 

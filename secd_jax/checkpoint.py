@@ -15,7 +15,6 @@ from __future__ import annotations
 import json
 import os
 import pathlib
-import shutil
 import sys
 import zipfile
 from typing import Any, Mapping
@@ -89,33 +88,13 @@ def save(
     run.mkdir(parents=True, exist_ok=True)
     name = f"ckpt_{int(step):08d}"
     meta = write(run / f"{name}.npz", step, tree, config=config, metrics=metrics)
-    if is_best:
-        _share(run / f"{name}.npz", run / "best.npz")
+    if is_best:  # a hard link where possible: a 3-seed full-size checkpoint is ~3 GB, its copy as much again
+        _io.atomic_link_or_copy(run / f"{name}.npz", run / "best.npz")
         _atomic_json(run / "best.json", dict(meta, source=name))
     # The pointer moves last: until here the previous checkpoint stays the one `latest` returns.
     _atomic_json(run / "last.json", {"checkpoint": name, "step": int(step)})
     _prune(run, keep_last)
     return run / f"{name}.npz"
-
-
-def _share(src: pathlib.Path, dst: pathlib.Path) -> None:
-    """`dst` becomes a copy of the finished file `src`, atomically: a hard link where the file system
-    has them (no second copy on disk: checkpoint files are never written in place, so sharing is safe,
-    and pruning `src` leaves `dst` whole), else a byte copy. A full-size 3-seed checkpoint is ~3 GB, and
-    the copy used to double it for every run whose newest checkpoint is its best."""
-    tmp = _io.temp_path(dst)
-    # a writer killed between link and rename leaves tmp as a LINK to an older checkpoint; copying
-    # into it would write through that link (a later process may reuse the pid), so it goes first
-    tmp.unlink(missing_ok=True)
-    try:
-        try:
-            os.link(src, tmp)
-        except OSError:  # no hard links here (some network / FAT file systems): copy
-            shutil.copyfile(src, tmp)
-        _io.commit(tmp, dst)
-    finally:
-        if os.path.lexists(tmp):
-            os.remove(tmp)
 
 
 def write(path: str | os.PathLike, step: int, tree: Any, *, config: Mapping[str, Any],

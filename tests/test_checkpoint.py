@@ -152,7 +152,7 @@ def test_best_shares_the_checkpoints_bytes_on_disk_and_outlives_its_pruning(tmp_
     # save with the same pid must not copy through it into ckpt 2
     os.link(tmp_path / "ckpt_00000002.npz", tmp_path / f".best.npz.tmp-{os.getpid()}")
     os.link(tmp_path / "ckpt_00000002.npz", tmp_path / "witness")  # ckpt 2's bytes, after its pruning too
-    monkeypatch.setattr(checkpoint.os, "link", no_links)
+    monkeypatch.setattr(os, "link", no_links)
     checkpoint.save(tmp_path, 3, {"w": np.full(4, 3.0)}, config={}, keep_last=1, is_best=True)
     assert os.stat(best).st_ino != os.stat(tmp_path / "ckpt_00000003.npz").st_ino
     np.testing.assert_array_equal(checkpoint.load(best)[0]["w"], np.full(4, 3.0))
